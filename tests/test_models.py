@@ -10,15 +10,18 @@ import torch
 
 from diffreg_ops.data import SyntheticPairs
 from diffreg_ops.models import (
+    CoarseAttention,
     ModelConfig,
     ReferenceModel,
     StandInDepthPrior,
     farthest_point_sampling,
     knn,
     patch_overlaps,
+    set_features,
 )
 from diffreg_ops.models.train import (
     PreparedPairs,
+    evaluate,
     load_checkpoint,
     load_pretrained,
     save_checkpoint,
@@ -87,6 +90,39 @@ def test_patch_overlaps_under_identity_pose() -> None:
     # moved away by 1 m, nothing agrees with the depth map any more
     far = patch_overlaps(pts, groups, depth, K, torch.eye(3)[None], torch.tensor([[0, 0, 1.0]]))
     assert (far.point_pixel == -1).all() and far.overlap_3d.sum() == 0
+
+
+def test_set_features_centre_each_set_and_normalise() -> None:
+    torch.manual_seed(0)
+    feats = torch.randn(2, 20, 6, dtype=torch.float64)
+    sets = torch.randint(0, 20, (2, 3, 5))
+    out = set_features(feats, sets)
+    assert out.shape == (2, 3, 5, 6)
+    torch.testing.assert_close(out.norm(dim=-1), torch.ones(2, 3, 5, dtype=torch.float64))
+    # what every member of the set shares is removed: a common shift changes nothing
+    shifted = set_features(feats + torch.randn(6, dtype=torch.float64) * 10, sets)
+    torch.testing.assert_close(shifted, out)
+    plain = set_features(feats, sets, centre=False)
+    ref = torch.nn.functional.normalize(feats[torch.arange(2)[:, None, None], sets], dim=-1)
+    torch.testing.assert_close(plain, ref)
+
+
+def test_coarse_attention_is_permutation_equivariant_and_differentiable() -> None:
+    torch.manual_seed(0)
+    att = CoarseAttention(8, layers=1, heads=2).double()
+    f2, r2 = torch.randn(2, 6, 8, dtype=torch.float64), torch.rand(2, 6, 2, dtype=torch.float64)
+    f3 = torch.randn(2, 5, 8, dtype=torch.float64, requires_grad=True)
+    g3 = torch.rand(2, 5, 3, dtype=torch.float64)
+    o2, o3 = att(f2, r2, f3, g3)
+    assert o2.shape == f2.shape and o3.shape == f3.shape
+    perm2, perm3 = torch.randperm(6), torch.randperm(5)
+    p2, p3 = att(f2[:, perm2], r2[:, perm2], f3[:, perm3], g3[:, perm3])
+    torch.testing.assert_close(p2, o2[:, perm2])
+    torch.testing.assert_close(p3, o3[:, perm3])
+    (o2.sum() + o3.square().sum()).backward()
+    assert f3.grad is not None and torch.isfinite(f3.grad).all() and f3.grad.abs().sum() > 0
+    with pytest.raises(ValueError, match="heads"):
+        CoarseAttention(10, heads=4)
 
 
 def test_standin_prior_pulls_depth_towards_the_ground_truth() -> None:
@@ -163,6 +199,21 @@ def test_register_shapes_and_dct_switch() -> None:
     raw = model.register(b.image, b.points, b.K, use_dct=False, generator=g)
     idx = reg.pixels  # same matches, only the DCT offsets differ
     assert torch.equal(idx, raw.pixels) and not torch.equal(reg.points_3d, raw.points_3d)
+
+
+def test_oracle_coarse_uses_the_ground_truth_patch_pairs() -> None:
+    torch.manual_seed(0)
+    model = ReferenceModel(ModelConfig(**TINY)).eval()
+    b = _batch()
+    pairs = (torch.tensor([[0, 3, 4, 9], [5, 1, 2, 6]]), torch.tensor([[2, 2, 1, 0], [7, 0, 3, 3]]))
+    reg = model.register(b.image, b.points, b.K, patch_pairs=pairs)
+    assert torch.equal(reg.patch_idx, pairs[0]) and torch.equal(reg.node_idx, pairs[1])
+    assert reg.points_3d.shape == (2, 4 * TINY["per_patch"], 3)
+    # the untrained model's own pairs are near chance; the ground-truth ones overlap
+    predicted = evaluate(model, _data(), batch_size=2, progress=False).summary()
+    oracle = evaluate(model, _data(), batch_size=2, progress=False, oracle_coarse=True).summary()
+    assert oracle.patch_inlier_ratio > 0.5
+    assert oracle.patch_inlier_ratio > predicted.patch_inlier_ratio
 
 
 def test_checkpoint_roundtrip_is_weights_only(tmp_path: Path) -> None:

@@ -108,6 +108,8 @@ def test_train_resumes_and_eval_prints_the_table(
     out = capsys.readouterr().out
     for row in ("IR (%)", "FMR (%)", "RR (%)", "RRE (deg)", "RTE (m)", "2 pairs"):
         assert row in out
+    assert main(["eval", str(cfg), str(ckpt), "--no-progress", "--oracle-coarse"]) == 0
+    assert "2 pairs" in capsys.readouterr().out
 
 
 def _free_port() -> int:

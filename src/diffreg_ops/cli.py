@@ -175,6 +175,7 @@ def _eval(args: argparse.Namespace) -> int:
             args.checkpoint,
             use_dct=False if args.no_dct else None,
             progress=not args.no_progress,
+            oracle_coarse=args.oracle_coarse,
         )
     except (FileNotFoundError, ValueError) as exc:
         print(f"diffreg-ops eval: {exc}", file=sys.stderr)
@@ -187,7 +188,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     demo = sub.add_parser("demo", help="run a synthetic registration end to end")
     demo.add_argument("--batch", type=int, default=2, help="synthetic pairs (default 2)")
-    demo.add_argument("--points", type=int, default=1024, help="points per cloud (default 1024)")
+    demo.add_argument("--points", type=int, default=2048, help="points per cloud (default 2048)")
     demo.add_argument("--seed", type=int, default=0, help="scene seed (held out from training)")
     demo.add_argument("--out", default="diffreg-demo.png", help="PNG figure to write ('' for none)")
     demo.set_defaults(func=_demo)
@@ -257,6 +258,11 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("config", help="TOML file (its [data] table names the held-out pairs)")
     ev.add_argument("checkpoint", help="a .pt checkpoint of diffreg-ops train")
     ev.add_argument("--no-dct", action="store_true", help="skip the DCT offsets (ablation)")
+    ev.add_argument(
+        "--oracle-coarse",
+        action="store_true",
+        help="ground-truth patch pairs instead of the predicted ones (diagnostic)",
+    )
     ev.add_argument("--no-progress", action="store_true", help="no progress bar")
     ev.set_defaults(func=_eval)
     return parser

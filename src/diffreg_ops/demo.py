@@ -111,7 +111,7 @@ def qualitative_figure(
 
 def run_demo(
     batch: int = 2,
-    num_points: int = 1024,
+    num_points: int = 2048,
     seed: int = 0,
     out: str | Path | None = "diffreg-demo.png",
     height: int = 120,

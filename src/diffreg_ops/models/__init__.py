@@ -5,6 +5,7 @@ See :doc:`/models`. ``diffreg-ops train CONFIG`` / ``diffreg-ops eval CONFIG CKP
 (:func:`load_pretrained`).
 """
 
+from .attention import CoarseAttention
 from .encoders import (
     ImageEncoder,
     ImageFeatures,
@@ -21,6 +22,7 @@ from .matching import (
     fine_match,
     patch_overlaps,
     patch_pixels,
+    set_features,
 )
 from .model import ModelConfig, ModelOutput, ReferenceModel, Registration
 from .prior import StandInDepthPrior, load_diffusers_prior
@@ -36,6 +38,7 @@ from .train import (
 )
 
 __all__ = [
+    "CoarseAttention",
     "Correspondences",
     "DataConfig",
     "ImageEncoder",
@@ -62,5 +65,6 @@ __all__ = [
     "patch_overlaps",
     "patch_pixels",
     "save_checkpoint",
+    "set_features",
     "train",
 ]

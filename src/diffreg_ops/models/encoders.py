@@ -302,7 +302,7 @@ class PointEncoder(nn.Module):
         z = points[..., 2:].clamp_min(1e-3)
         f = F.relu(self.embed(torch.cat((points - centre, points[..., :2] / z, z), dim=-1)))
         nb = knn(points, points, self.k)
-        f = self.fine1(f, points, points, nb)
+        f = f + self.fine1(f, points, points, nb)  # residual: keep each point's own feature
         f = f + self.fine2(f, points, points, nb)
         node_idx = farthest_point_sampling(points, self.num_nodes)
         nodes = _gather(points, node_idx)

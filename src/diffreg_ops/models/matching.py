@@ -18,6 +18,7 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import torch
+import torch.nn.functional as F
 
 from ..camera import transform_points
 
@@ -29,6 +30,7 @@ __all__ = [
     "fine_match",
     "patch_overlaps",
     "patch_pixels",
+    "set_features",
 ]
 
 
@@ -256,6 +258,34 @@ def patch_pixels(patch_idx: torch.Tensor, hf: int, wf: int, cells: int) -> torch
     return (rows * wf + cols).flatten(-2)
 
 
+def set_features(feats: torch.Tensor, sets: torch.Tensor, centre: bool = True) -> torch.Tensor:
+    """Features of index sets, L2-normalised, optionally centred on each set's mean first.
+
+    Centring removes what every member of a set shares (a patch's context), so that the
+    fine level compares what varies *inside* a patch pair. Without it, fine features
+    computed by a network are dominated by that shared component at the start of training
+    and the fine circle loss stalls where positives and negatives are equally far apart.
+
+    Args:
+        feats: :math:`(B, N, C)` features.
+        sets: :math:`(B, K, S)` int64 indices into ``N``.
+        centre: subtract each set's mean feature before normalising.
+
+    Returns:
+        :math:`(B, K, S, C)`.
+
+    Example:
+        >>> set_features(torch.randn(2, 10, 4), torch.randint(0, 10, (2, 3, 5))).shape
+        torch.Size([2, 3, 5, 4])
+    """
+    b, k, s = sets.shape
+    c = feats.shape[-1]
+    x = torch.gather(feats, 1, sets.reshape(b, -1, 1).expand(-1, -1, c)).reshape(b, k, s, c)
+    if centre:
+        x = x - x.mean(dim=2, keepdim=True)
+    return F.normalize(x, dim=-1)
+
+
 def fine_match(
     fine_2d: torch.Tensor,
     fine_3d: torch.Tensor,
@@ -265,18 +295,21 @@ def fine_match(
     grid: torch.Tensor,
     per_patch: int,
     temperature: float = 0.1,
+    centre: bool = False,
 ) -> Correspondences:
     """The ``per_patch`` best pixel-point pairs inside each matched patch pair.
 
     Args:
-        fine_2d: :math:`(B, H_f W_f, C)` L2-normalised fine pixel features.
-        fine_3d: :math:`(B, N, C)` L2-normalised point features.
+        fine_2d: :math:`(B, H_f W_f, C)` fine pixel features.
+        fine_3d: :math:`(B, N, C)` point features.
         pixel_sets: :math:`(B, K, S)` fine-pixel indices of each matched image patch.
         point_sets: :math:`(B, K, G)` point indices of each matched point patch.
         coarse_score: :math:`(B, K)` scores of the patch pairs.
         grid: :math:`(H_f W_f, 2)` pixel coordinates of the fine pixels.
         per_patch: correspondences per patch pair (at most ``S G``).
         temperature: dual-softmax temperature.
+        centre: centre the features on each set's mean (:func:`set_features`); they are
+            L2-normalised inside each set either way.
 
     Returns:
         :class:`Correspondences` with ``M = K per_patch``.
@@ -297,10 +330,9 @@ def fine_match(
     g = point_sets.shape[-1]
     if not 1 <= per_patch <= s * g:
         raise ValueError(f"per_patch: expected 1 <= per_patch <= {s * g}, got {per_patch}")
-    c = fine_2d.shape[-1]
-    f2 = torch.gather(fine_2d, 1, pixel_sets.reshape(b, -1, 1).expand(-1, -1, c))
-    f3 = torch.gather(fine_3d, 1, point_sets.reshape(b, -1, 1).expand(-1, -1, c))
-    sim = f2.reshape(b, k, s, c) @ f3.reshape(b, k, g, c).transpose(-1, -2)
+    f2 = set_features(fine_2d, pixel_sets, centre)
+    f3 = set_features(fine_3d, point_sets, centre)
+    sim = f2 @ f3.transpose(-1, -2)
     scores = dual_softmax(sim, temperature).flatten(2)  # (B, K, S*G)
     top = scores.detach().topk(per_patch, dim=-1).indices
     fine_score = torch.gather(scores, 2, top)

@@ -31,6 +31,7 @@ from ..losses import coarse_circle_loss, fine_circle_loss, offset_loss
 from ..pnp import bpnp
 from ..ransac import pnp_ransac
 from ..render import render_depth
+from .attention import CoarseAttention
 from .encoders import ImageEncoder, PointEncoder, _gather
 from .matching import (
     Correspondences,
@@ -39,6 +40,7 @@ from .matching import (
     fine_match,
     patch_overlaps,
     patch_pixels,
+    set_features,
 )
 from .prior import StandInDepthPrior
 
@@ -59,6 +61,9 @@ class ModelConfig:
         group_size: points per point patch.
         knn: neighbours of the point encoder's fine layers.
         radius: metres, the point encoder's neighbourhood scale.
+        coarse_layers: rounds of self/cross attention between the patches
+            (:class:`~diffreg_ops.models.CoarseAttention`; 0: none).
+        coarse_heads: attention heads.
         temperature: dual-softmax temperature (both levels).
         train_patches: ground-truth patch pairs per sample during training.
         test_patches: predicted patch pairs per sample at inference.
@@ -75,6 +80,9 @@ class ModelConfig:
         neg_radius_2d: pixels.
         fine_squared: squared feature distance in the fine circle loss (2D3D-MATR's choice;
             ``False``: unsquared, the scale the default margins were chosen for).
+        centre_features: centre features before normalising them: coarse features on the
+            mean of their image / cloud, fine features on the mean of their patch
+            (:func:`~diffreg_ops.models.set_features`), for matching and the losses.
         coarse_pos_overlap: overlap (both sides) of a positive patch pair.
         coarse_neg_overlap: overlap (both sides) below which a patch pair is negative.
         alpha: weight of the metric (coarse + fine circle) loss.
@@ -91,6 +99,8 @@ class ModelConfig:
     group_size: int = 16
     knn: int = 16
     radius: float = 0.1
+    coarse_layers: int = 2
+    coarse_heads: int = 4
     temperature: float = 0.1
     train_patches: int = 32
     test_patches: int = 64
@@ -106,6 +116,7 @@ class ModelConfig:
     pos_radius_2d: float = 2.5
     neg_radius_2d: float = 4.0
     fine_squared: bool = False
+    centre_features: bool = True
     coarse_pos_overlap: float = 0.2
     coarse_neg_overlap: float = 0.05
     alpha: float = 1.0
@@ -181,6 +192,28 @@ class Registration(NamedTuple):
     node_idx: torch.Tensor
 
 
+def _patch_rays(size: tuple[int, ...], K: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
+    """``(B, P, 2)`` normalised rays of the image patches' centres (row-major patches)."""
+    p = ImageEncoder.patch
+    h, w = size[0] // p, size[1] // p
+    v, u = torch.meshgrid(
+        torch.arange(h, dtype=like.dtype, device=like.device) * p + (p - 1) / 2,
+        torch.arange(w, dtype=like.dtype, device=like.device) * p + (p - 1) / 2,
+        indexing="ij",
+    )
+    u, v = u.reshape(1, -1), v.reshape(1, -1)
+    return torch.stack(
+        ((u - K[:, 0, 2, None]) / K[:, 0, 0, None], (v - K[:, 1, 2, None]) / K[:, 1, 1, None]),
+        dim=-1,
+    )
+
+
+def _node_geometry(nodes: torch.Tensor) -> torch.Tensor:
+    """``(B, N_c, 3)``: each node's ray ``(x/z, y/z)`` and depth ``z`` in the cloud frame."""
+    z = nodes[..., 2:].clamp_min(1e-3)
+    return torch.cat((nodes[..., :2] / z, z), dim=-1)
+
+
 def _per_sample_mean(values: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
     """Mean over the valid entries of each sample (0 without any), then over samples."""
     v = valid.to(values.dtype)
@@ -226,6 +259,7 @@ class ReferenceModel(nn.Module):
         self.point_encoder = PointEncoder(
             cfg.coarse_dim, cfg.fine_dim, cfg.num_nodes, cfg.group_size, cfg.knn, cfg.radius
         )
+        self.coarse_attention = CoarseAttention(cfg.coarse_dim, cfg.coarse_layers, cfg.coarse_heads)
         self.dct = DeformableCorrespondenceTuning(cfg.fine_dim, cfg.fine_dim, cfg.dct_hidden)
         if prior is None:
             standin = StandInDepthPrior()
@@ -252,9 +286,16 @@ class ReferenceModel(nn.Module):
         img = self.image_encoder(image, K)
         pts = self.point_encoder(points)
         hf, wf = img.fine.shape[-2:]
+        c2, c3 = img.coarse.flatten(2).transpose(1, 2), pts.coarse
+        if self.config.coarse_layers > 0:
+            c2, c3 = self.coarse_attention(
+                c2, _patch_rays(image.shape[-2:], K, image), c3, _node_geometry(pts.nodes)
+            )
+        if self.config.centre_features:
+            c2, c3 = c2 - c2.mean(1, keepdim=True), c3 - c3.mean(1, keepdim=True)
         return {
-            "c2": F.normalize(img.coarse.flatten(2).transpose(1, 2), dim=-1),
-            "c3": F.normalize(pts.coarse, dim=-1),
+            "c2": F.normalize(c2, dim=-1),
+            "c3": F.normalize(c3, dim=-1),
             "f2": F.normalize(img.fine.flatten(2).transpose(1, 2), dim=-1),
             "f3": F.normalize(pts.fine, dim=-1),
             "fine_raw_2d": img.fine.flatten(2).transpose(1, 2),
@@ -277,14 +318,15 @@ class ReferenceModel(nn.Module):
         groups = e["groups"]
         point_sets = torch.gather(groups, 1, node_idx[..., None].expand(-1, -1, groups.shape[-1]))
         corr = fine_match(
-            e["f2"],
-            e["f3"],
+            e["fine_raw_2d"],
+            e["fine_raw_3d"],
             pixel_sets,
             point_sets,
             coarse_score,
             e["grid"],
             self.config.per_patch,
             self.config.temperature,
+            centre=self.config.centre_features,
         )
         return corr, pixel_sets, point_sets
 
@@ -367,8 +409,8 @@ class ReferenceModel(nn.Module):
         c = e["f2"].shape[-1]
         rep = lambda x: x.repeat_interleave(kp, dim=0)
         fine = fine_circle_loss(
-            _gather(e["f2"], pixel_sets).reshape(b * kp, s, c),
-            _gather(e["f3"], point_sets).reshape(b * kp, g, c),
+            set_features(e["fine_raw_2d"], pixel_sets, cfg.centre_features).reshape(b * kp, s, c),
+            set_features(e["fine_raw_3d"], point_sets, cfg.centre_features).reshape(b * kp, g, c),
             e["grid"][pixel_sets].reshape(b * kp, s, 2),
             torch.gather(fine_depth, 1, pixel_sets.reshape(b, -1)).reshape(b * kp, s),
             _gather(points, point_sets).reshape(b * kp, g, 3),
@@ -462,6 +504,7 @@ class ReferenceModel(nn.Module):
         *,
         use_dct: bool | None = None,
         generator: torch.Generator | None = None,
+        patch_pairs: tuple[torch.Tensor, torch.Tensor] | None = None,
     ) -> Registration:
         """Register images to clouds: matching, DCT, PnP-RANSAC with BPnP refinement.
 
@@ -471,6 +514,10 @@ class ReferenceModel(nn.Module):
             K: :math:`(B, 3, 3)` intrinsics.
             use_dct: override ``config.use_dct``.
             generator: RANSAC's random draws.
+            patch_pairs: ``(patch_idx, node_idx)``, each :math:`(B, K)` int64, to use in
+                place of the predicted coarse matches (e.g. ground-truth pairs, which
+                evaluates everything after the coarse level on its own). The nodes are
+                those of the point encoder (farthest point sampling, deterministic).
 
         Returns:
             :class:`Registration`.
@@ -481,10 +528,14 @@ class ReferenceModel(nn.Module):
         cfg = self.config
         e = self._encode(image, points, K)
         scores = dual_softmax(e["c2"] @ e["c3"].transpose(1, 2), cfg.temperature).flatten(1)
-        top = scores.topk(min(cfg.test_patches, scores.shape[1]), dim=1)
         nc = e["c3"].shape[1]
-        patch_idx, node_idx = top.indices // nc, top.indices % nc
-        corr, _, _ = self._correspondences(e, patch_idx, node_idx, top.values)
+        if patch_pairs is None:
+            top = scores.topk(min(cfg.test_patches, scores.shape[1]), dim=1)
+            patch_idx, node_idx, score = top.indices // nc, top.indices % nc, top.values
+        else:
+            patch_idx, node_idx = patch_pairs
+            score = torch.gather(scores, 1, patch_idx * nc + node_idx)
+        corr, _, _ = self._correspondences(e, patch_idx, node_idx, score)
         x, offsets = self._offsets(e, corr, points, K)
         if cfg.use_dct if use_dct is None else use_dct:
             x = x + offsets

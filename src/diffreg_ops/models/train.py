@@ -490,6 +490,7 @@ def evaluate(
     seed: int = 0,
     progress: bool = True,
     device: str | torch.device = "cpu",
+    oracle_coarse: bool = False,
 ) -> RegistrationEvaluator:
     """Register every pair of ``data`` and collect the paper's metrics per scene.
 
@@ -505,6 +506,9 @@ def evaluate(
         seed: RANSAC seed.
         progress: show a tqdm bar.
         device: where to run.
+        oracle_coarse: replace the predicted patch pairs by the ``test_patches`` best
+            ground-truth pairs (largest smaller-side overlap): a diagnostic that measures
+            everything after the coarse level on its own.
 
     Returns:
         A filled :class:`~diffreg_ops.metrics.RegistrationEvaluator` (``.table()`` prints the
@@ -519,7 +523,17 @@ def evaluate(
         b = data.batch(list(range(start, min(start + batch_size, len(data))))).to(
             torch.device(device)
         )
-        reg = model.register(b.image, b.points, b.K, use_dct=use_dct, generator=gen)
+        pairs = None
+        if oracle_coarse:
+            groups = model.point_encoder(b.points).groups
+            gt = patch_overlaps(b.points, groups, b.depth, b.K, b.R, b.t)
+            quality = torch.minimum(gt.overlap_2d, gt.overlap_3d).flatten(1)
+            top = quality.topk(min(model.config.test_patches, quality.shape[1]), dim=1).indices
+            nc = groups.shape[1]
+            pairs = (top // nc, top % nc)
+        reg = model.register(
+            b.image, b.points, b.K, use_dct=use_dct, generator=gen, patch_pairs=pairs
+        )
         fine_depth = b.depth[:, 0, ::2, ::2]
         u = (reg.pixels[..., 0] / 2).round().long()
         v = (reg.pixels[..., 1] / 2).round().long()
@@ -551,6 +565,7 @@ def evaluate_command(
     use_dct: bool | None = None,
     progress: bool = True,
     out: Any = None,
+    oracle_coarse: bool = False,
 ) -> int:
     """``diffreg-ops eval``: print the paper's table of a checkpoint on the held-out pairs.
 
@@ -560,6 +575,8 @@ def evaluate_command(
         use_dct: ``False`` skips the DCT offsets; ``None``: the config's ``use_dct``.
         progress: show a tqdm bar.
         out: text stream (default stdout).
+        oracle_coarse: ground-truth patch pairs instead of the predicted ones (see
+            :func:`evaluate`).
 
     Returns:
         0.
@@ -582,6 +599,7 @@ def evaluate_command(
         use_dct=use_dct,
         progress=progress,
         device=_device(train_cfg.device),
+        oracle_coarse=oracle_coarse,
     )
     s = ev.summary()
     print(ev.table(), file=out)
