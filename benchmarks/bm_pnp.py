@@ -1,6 +1,6 @@
 """BPnP: speed, accuracy and gradient error, side by side with the PnP layers people use.
 
-    python benchmarks/bm_pnp.py [--quick] [--json out.json] [--skip-memory]
+    python benchmarks/bm_pnp.py [--quick] [--json out.json] [--cpu-time]
 
 Peers, all measured in this run on the same problems:
 * ``opencv_loop``: a per-sample loop of ``cv2.solvePnP(SOLVEPNP_ITERATIVE)`` (forward only);

@@ -11,7 +11,13 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import diffreg_ops as dro
-from diffreg_ops.pnp import _linearize, _stationarity_vjp, exact_hessian
+from diffreg_ops.pnp import (
+    _linearize,
+    _rotation_log,
+    _stationarity_vjp,
+    _well_conditioned,
+    exact_hessian,
+)
 
 from .helpers import gradcheck
 
@@ -73,6 +79,61 @@ def test_gradcheck_exact(case: str, wrt: str) -> None:
         return sol.R, sol.t
 
     assert gradcheck(fn, [inputs[wrt]])
+
+
+@pytest.mark.parametrize("wrt", ["points_3d", "K", "weights"])
+def test_gradcheck_rvec_and_cost(wrt: str) -> None:
+    """The rotation vector and the cost come out of the solver with their own backward
+    (inverse left Jacobian of SO(3); envelope theorem for the cost)."""
+    x, uv, K, _, _ = make_problem(B=2, N=8, seed=2, noise=1.0)
+    w = 0.2 + torch.rand(2, 8, dtype=F64, generator=torch.Generator().manual_seed(7))
+    inputs = {"points_3d": x, "K": K.clone(), "weights": w}
+
+    def fn(a: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        args = dict(inputs, **{wrt: a})
+        sol = dro.bpnp(args["points_3d"], uv, args["K"], args["weights"])
+        assert bool(sol.converged.all())
+        return sol.rvec, sol.cost
+
+    assert gradcheck(fn, [inputs[wrt]])
+
+
+def test_unit_weights_fast_path_matches_explicit_ones() -> None:
+    """``weights=None`` skips every weight multiply; same solution and gradients as ones."""
+    x, uv, K, _, _ = make_problem(B=3, N=40, noise=1.0, seed=16)
+    ones = torch.ones(3, 40, dtype=F64)
+    grads = []
+    for w in (None, ones):
+        xr, uvr = x.clone().requires_grad_(), uv.clone().requires_grad_()
+        sol = dro.bpnp(xr, uvr, K, w)
+        loss = (sol.R * torch.arange(9.0, dtype=F64).view(3, 3)).sum() + sol.t.sum()
+        loss = loss + sol.rvec.sum() + sol.cost.sum()
+        grads.append((sol, *torch.autograd.grad(loss, [xr, uvr])))
+    (a, gxa, gua), (b, gxb, gub) = grads
+    assert a.converged.tolist() == b.converged.tolist() == [True] * 3
+    for u, v in ((a.R, b.R), (a.t, b.t), (a.cost, b.cost), (gxa, gxb), (gua, gub)):
+        torch.testing.assert_close(u, v, rtol=1e-9, atol=1e-10)
+
+
+def test_rotation_log_matches_matrix_to_axis_angle() -> None:
+    g = torch.Generator().manual_seed(3)
+    axis = torch.nn.functional.normalize(torch.randn(64, 3, dtype=F64, generator=g), dim=-1)
+    for angle in (0.0, 1e-9, 1e-5, 0.3, 2.0, 2.5, math.pi - 1e-6, math.pi):
+        R = dro.axis_angle_to_matrix(angle * axis)
+        torch.testing.assert_close(_rotation_log(R), dro.matrix_to_axis_angle(R))
+
+
+def test_well_conditioned_is_the_scaled_eigenvalue_test() -> None:
+    g = torch.Generator().manual_seed(4)
+    A = torch.randn(200, 6, 5, dtype=F64, generator=g)  # rank 5, plus a ridge
+    scale = torch.logspace(-14, 0, 200, dtype=F64)
+    H = A @ A.mT + scale[:, None, None] * torch.eye(6, dtype=F64)
+    H[:, 0] *= 1e3  # badly scaled rows and columns: the test is Jacobi-scaled
+    H[:, :, 0] *= 1e3
+    d = torch.diagonal(H, dim1=-2, dim2=-1).rsqrt()
+    ref = torch.linalg.eigvalsh(H * d[:, :, None] * d[:, None, :])[:, 0] > 1e-10
+    assert torch.equal(_well_conditioned(H), ref)
+    assert 0 < int(ref.sum()) < 200
 
 
 def _loss_grads(hessian: str, x, uv, K, w) -> list[torch.Tensor]:
@@ -376,8 +437,9 @@ def test_gradient_descent_through_the_layer_recovers_the_points() -> None:
         opt.zero_grad()
         loss.backward()
         opt.step()
-    assert float(loss) < 0.05 * first
-    assert math.isfinite(float(loss))
+    final = float(loss.detach())
+    assert final < 0.05 * first
+    assert math.isfinite(final)
 
 
 @pytest.mark.cuda

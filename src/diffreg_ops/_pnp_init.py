@@ -36,7 +36,7 @@ def nearest_rotation(M: torch.Tensor, iters: int = 8) -> torch.Tensor:
     if M.shape[0] <= 256:
         U, _, Vh = torch.linalg.svd(M)
         D = torch.ones_like(M[..., 0])
-        D[..., 2] = torch.det(U @ Vh)
+        D[..., 2] = _det3(U @ Vh)
         return (U * D[..., None, :]) @ Vh
     for _ in range(iters):
         a, b, c = M[..., 0], M[..., 1], M[..., 2]
@@ -50,38 +50,75 @@ def nearest_rotation(M: torch.Tensor, iters: int = 8) -> torch.Tensor:
     return M
 
 
-def _weighted_centre(x: torch.Tensor, w: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+def _det3(M: torch.Tensor) -> torch.Tensor:
+    """Determinants of (..., 3, 3) matrices, as the triple product of the columns (a few
+    elementwise ops; ``torch.det`` runs an LU per matrix)."""
+    return (M[..., 0] * torch.linalg.cross(M[..., 1], M[..., 2])).sum(-1)
+
+
+def _weighted_centre(
+    x: torch.Tensor, w: torch.Tensor | None
+) -> tuple[torch.Tensor, torch.Tensor | float]:
+    if w is None:  # unit weights
+        return x.mean(-1), float(x.shape[-1])
     wsum = w.sum(-1).clamp_min(torch.finfo(w.dtype).tiny)
     return (x * w[:, None, :]).sum(-1) / wsum[:, None], wsum
 
 
-def _null_vector(
-    X: torch.Tensor, m: torch.Tensor, w: torch.Tensor, fast: bool = False
-) -> torch.Tensor:
-    """Least-squares null vector of the stacked DLT rows of ``m ~ P X``; X (B, k, N).
+def _dlt_matrix_index(k: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Gather indices and signs into the flattened moments (with a trailing zero slot):
+    ``A = sign * G[idx1] + G[idx2]``, see :func:`_dlt_matrix`."""
+    n = 3 * k
+    zero = n * n
+    idx1 = torch.full((n, n), zero, dtype=torch.long)
+    idx2 = torch.full((n, n), zero, dtype=torch.long)
+    sign = torch.ones(n, n, dtype=torch.float64)
+    for i in range(k):
+        for j in range(k):
+            for bi, bj, gi, gj, sg in [
+                (0, 0, 0, 0, 1), (1, 1, 0, 0, 1),  # S
+                (0, 2, 0, 1, -1), (1, 2, 0, 2, -1),  # -S_x, -S_y
+                (2, 0, 1, 0, -1), (2, 1, 2, 0, -1),  # -S_x^T, -S_y^T
+                (2, 2, 1, 1, 1),  # S_xx (+ S_yy below)
+            ]:  # fmt: skip
+                idx1[bi * k + i, bj * k + j] = (gi * k + i) * n + gj * k + j
+                sign[bi * k + i, bj * k + j] = sg
+            idx2[2 * k + i, 2 * k + j] = (2 * k + i) * n + 2 * k + j
+    return idx1.flatten(), idx2.flatten(), sign.flatten()
 
-    Every point gives the rows ``[X, 0, -m_x X]`` and ``[0, X, -m_y X]``; their weighted
-    normal matrix has the block form ``[[S, 0, -S_x], [0, S, -S_y], [-S_x, -S_y, S_2]]``
-    with ``S_f = sum_i w_i f_i X_i X_i^T``, so it is assembled from four moment matrices
-    (one bmm) instead of materialising the rows. Returns the eigenvector of the smallest
-    eigenvalue, (B, 3k): by ``eigh``, or with ``fast`` by three steps of inverse iteration
-    (batched LU solves, ~10x cheaper than eigh for tiny matrices; accurate when the
-    smallest eigenvalue is well separated, as for minimal sets in RANSAC).
-    """
+
+_DLT_INDEX = {k: _dlt_matrix_index(k) for k in (3, 4)}
+
+
+def _dlt_matrix(G: torch.Tensor, k: int) -> torch.Tensor:
+    """The DLT normal matrix ``[[S, 0, -S_x], [0, S, -S_y], [-S_x, -S_y, S_xx + S_yy]]``
+    from the moments ``G`` (B, 3k, 3k) of the rows ``(X, m_x X, m_y X)`` (two gathers)."""
+    B, n = G.shape[0], 3 * k
+    idx1, idx2, sign = (a.to(G.device) for a in _DLT_INDEX[k])
+    Gf = torch.cat([G.reshape(B, n * n), G.new_zeros(B, 1)], -1)
+    return torch.addcmul(Gf[:, idx2], Gf[:, idx1], sign.to(G.dtype)).view(B, n, n)
+
+
+def _moments(
+    X: torch.Tensor, m: torch.Tensor, w: torch.Tensor | None, Y: torch.Tensor | None = None
+) -> torch.Tensor:
+    """``sum_i w_i y_i y_i^T`` for ``y = (X, m_x X, m_y X)``: (B, 3k, 3k), one bmm. ``Y``
+    (B, 3k, N): a buffer whose first k rows already are ``X``."""
     B, k, N = X.shape
-    outer = (X[:, :, None, :] * X[:, None, :, :]).reshape(B, k * k, N)
-    mx, my = m[:, 0], m[:, 1]
-    coef = torch.stack([w, w * mx, w * my, w * (mx * mx + my * my)], 1)  # (B, 4, N)
-    S0, Sx, Sy, S2 = (coef @ outer.transpose(1, 2)).reshape(B, 4, k, k).unbind(1)
-    zero = torch.zeros_like(S0)
-    A = torch.cat(
-        [
-            torch.cat([S0, zero, -Sx], -1),
-            torch.cat([zero, S0, -Sy], -1),
-            torch.cat([-Sx, -Sy, S2], -1),
-        ],
-        -2,
-    )
+    if Y is None:
+        Y = X.new_empty(B, 3 * k, N)
+        Y[:, :k] = X
+    torch.mul(X, m[:, :1], out=Y[:, k : 2 * k])
+    torch.mul(X, m[:, 1:], out=Y[:, 2 * k :])
+    Yw = Y if w is None else Y * w[:, None, :]
+    return Yw @ Y.transpose(1, 2)
+
+
+def _smallest_eigenvector(A: torch.Tensor, fast: bool = False) -> torch.Tensor:
+    """The eigenvector of the smallest eigenvalue of the PSD ``A`` (B, n, n): by ``eigh``,
+    or with ``fast`` by three steps of inverse iteration (batched LU solves, ~10x cheaper
+    than eigh for tiny matrices; accurate when the smallest eigenvalue is well separated, as
+    for minimal sets in RANSAC)."""
     if not fast:
         return torch.linalg.eigh(A)[1][..., 0]  # eigenvalues ascending; A is PSD
     n = A.shape[-1]
@@ -95,25 +132,62 @@ def _null_vector(
     return torch.nan_to_num(v[..., 0])
 
 
+def _null_vector(
+    X: torch.Tensor, m: torch.Tensor, w: torch.Tensor | None, fast: bool = False
+) -> torch.Tensor:
+    """Least-squares null vector of the stacked DLT rows of ``m ~ P X``; X (B, k, N).
+
+    Every point gives the rows ``[X, 0, -m_x X]`` and ``[0, X, -m_y X]``; their weighted
+    normal matrix has the block form ``[[S, 0, -S_x], [0, S, -S_y], [-S_x, -S_y, S_2]]``
+    with ``S_f = sum_i w_i f_i X_i X_i^T``, so it is assembled from the moments of
+    ``(X, m_x X, m_y X)`` (one bmm) instead of materialising the rows. Returns the
+    eigenvector of the smallest eigenvalue, (B, 3k) (see :func:`_smallest_eigenvector`).
+    """
+    A = _dlt_matrix(_moments(X, m, w), X.shape[1])
+    return _smallest_eigenvector(A, fast)
+
+
 def _dlt(
-    x: torch.Tensor, m: torch.Tensor, w: torch.Tensor, fast: bool = False
-) -> tuple[torch.Tensor, torch.Tensor]:
+    x: torch.Tensor, m: torch.Tensor, w: torch.Tensor | None, fast: bool = False
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """DLT pose, and the (unnormalised) second moments of the centred points (B, 3, 3)."""
     c, wsum = _weighted_centre(x, w)
-    xc = x - c[:, :, None]
-    s = ((w * xc.square().sum(1)).sum(-1) / wsum).sqrt().clamp_min(1e-300)
-    X = torch.cat([xc / s[:, None, None], torch.ones_like(x[:, :1])], 1)
-    P = _null_vector(X, m, w, fast).reshape(-1, 3, 4)
-    P = P * torch.where(torch.det(P[..., :3]) < 0, -1.0, 1.0).to(P.dtype)[:, None, None]
+    # moments of the centred points X = (x - c, 1); the scale normalisation (X[:3] / s,
+    # with s the RMS distance to the centre) is applied to the moments: G <- D G D
+    B, _, N = x.shape
+    Y = x.new_empty(B, 12, N)
+    torch.sub(x, c[:, :, None], out=Y[:, :3])
+    Y[:, 3] = 1.0
+    G = _moments(Y[:, :4], m, w, Y)
+    cov = G[:, :3, :3]
+    s = (torch.diagonal(cov, dim1=-2, dim2=-1).sum(-1) / wsum).sqrt().clamp_min(1e-300)
+    d = torch.ones_like(G[:, 0])
+    d.view(-1, 3, 4)[:, :, :3] = (1.0 / s)[:, None, None]
+    A = _dlt_matrix(G * d[:, :, None] * d[:, None, :], 4)
+    if fast:
+        P = _smallest_eigenvector(A, fast).reshape(-1, 3, 4)
+    else:
+        # the scale is fixed by P[2, 3] = 1 instead of |P| = 1 (one 11x11 solve, several
+        # times cheaper than eigh): with centred points P[2, 3] is the depth of the centroid
+        # (times the unknown scale), never 0 for a scene in front of the camera
+        sol, info = torch.linalg.solve_ex(A[:, :11, :11], -A[:, :11, 11:])
+        P = torch.cat([sol[..., 0], torch.ones_like(sol[:, :1, 0])], -1).reshape(-1, 3, 4)
+        ok = (info == 0) & torch.isfinite(sol.sum((1, 2)))
+        if not bool(ok.all()):  # singular (degenerate) samples: the eigenvector instead
+            P = torch.where(ok[:, None, None], P, _smallest_eigenvector(A).reshape(-1, 3, 4))
+    det = _det3(P[..., :3])
+    P = P * torch.where(det < 0, -1.0, 1.0).to(P.dtype)[:, None, None]
     R = nearest_rotation(P[..., :3])
-    lam = torch.det(P[..., :3]).clamp_min(1e-300).pow(1.0 / 3.0)
+    lam = det.abs().clamp_min(1e-300).pow(1.0 / 3.0)
     t = s[:, None] * P[..., 3] / lam[:, None] - (R @ c[..., None])[..., 0]
-    return R, t
+    return R, t, cov
 
 
 def _homography(
     x: torch.Tensor, m: torch.Tensor, w: torch.Tensor, fast: bool = False
 ) -> tuple[torch.Tensor, torch.Tensor]:
     c, wsum = _weighted_centre(x, w)
+    assert isinstance(wsum, torch.Tensor)  # (w is a tensor here)
     xc = x - c[:, :, None]
     cov = (xc * w[:, None, :]) @ xc.transpose(1, 2) / wsum[:, None, None]
     evals, vecs = torch.linalg.eigh(cov)
@@ -157,39 +231,45 @@ def reprojection_cost(
 
 
 def initial_pose(
-    x: torch.Tensor, uv: torch.Tensor, K: torch.Tensor, w: torch.Tensor, fast: bool = False
+    x: torch.Tensor,
+    uv: torch.Tensor,
+    K: torch.Tensor,
+    w: torch.Tensor | None,
+    fast: bool = False,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Closed-form pose for each sample: the better of DLT and plane homography.
 
     Args:
-        x: (B, 3, N) world points. uv: (B, 2, N) pixels. K: (B, 3, 3). w: (B, N) >= 0.
+        x: (B, 3, N) world points. uv: (B, 2, N) pixels. K: (B, 3, 3). w: (B, N) >= 0,
+            or None for unit weights.
         fast: null vectors by inverse iteration instead of eigh (for minimal sets).
 
     Returns:
         (R (B, 3, 3), t (B, 3)), finite for every sample.
     """
-    fx, fy = K[:, 0, 0, None], K[:, 1, 1, None]
-    cx, cy, skew = K[:, 0, 2, None], K[:, 1, 2, None], K[:, 0, 1, None]
-    my = (uv[:, 1] - cy) / fy
-    mx = (uv[:, 0] - cx - skew * my) / fx
-    m = torch.stack([mx, my], 1)
+    # normalised image coordinates m = K^-1 (u, v, 1) (K upper triangular, K[2, 2] = 1)
+    Kinv = torch.linalg.inv_ex(K)[0]
+    m = torch.baddbmm(Kinv[:, :2, 2:], Kinv[:, :2, :2], uv)
     eye = torch.eye(3, dtype=x.dtype, device=x.device)
-    candidates = [_dlt(x, m, w, fast)]
+    R_dlt, t_dlt, cov = _dlt(x, m, w, fast)
+    candidates = [(R_dlt, t_dlt)]
     # the homography is only needed where the DLT may fail: fewer than 6 weighted points,
     # or (nearly) planar points (smallest / largest variance below 1e-3)
-    c, wsum = _weighted_centre(x, w)
-    xc = x - c[:, :, None]
-    evals = torch.linalg.eigvalsh((xc * w[:, None, :]) @ xc.transpose(1, 2) / wsum[:, None, None])
+    evals = torch.linalg.eigvalsh(cov)
     flat = evals[:, 0] <= 1e-3 * evals[:, 2]
-    if bool((flat | ((w > 0).sum(-1) < 6)).any()):
+    few = (x.shape[-1] < 6) if w is None else ((w > 0).sum(-1) < 6)
+    if bool((flat | few).any()):
+        if w is None:
+            w = torch.ones_like(x[:, 0])
         candidates.append(_homography(x, m, w, fast))
     if len(candidates) == 1:  # nothing to choose from
         R, t = candidates[0]
-        finite = torch.isfinite(R).flatten(-2).all(-1) & torch.isfinite(t).all(-1)
+        finite = torch.isfinite(R.flatten(-2).sum(-1) + t.sum(-1))
         return (
             torch.where(finite[:, None, None], R, eye),
             torch.where(finite[:, None], t, torch.zeros_like(t)),
         )
+    assert w is not None
     best = None
     for R, t in candidates:
         finite = torch.isfinite(R).flatten(-2).all(-1) & torch.isfinite(t).all(-1)

@@ -73,35 +73,79 @@ class _Linearization(NamedTuple):
     grad: torch.Tensor  # (B, 6)  dC/dxi
     hess: torch.Tensor  # (B, 6, 6)  Gauss-Newton Hessian
     front: torch.Tensor  # (B,)  every weighted point has Z > 0
+    packed: torch.Tensor | None = None  # (B, 43): hess, grad, cost (the others are views)
+
+
+def _unpack(packed: torch.Tensor, front: torch.Tensor) -> _Linearization:
+    return _Linearization(
+        packed[:, 42], packed[:, 36:42], packed[:, :36].view(-1, 6, 6), front, packed
+    )
 
 
 class _Geometry(NamedTuple):
     # points are laid out last, (B, k, N), so elementwise work vectorises along N
     X: torch.Tensor  # (B, 3, N) camera-frame points
-    inv_z: torch.Tensor  # (B, N), 1/Z (1 where Z <= 0)
-    xn: torch.Tensor  # (B, N) X/Z
-    yn: torch.Tensor  # (B, N) Y/Z
-    eu: torch.Tensor  # (B, N) u - cx of the projection
-    ev: torch.Tensor  # (B, N) v - cy of the projection
-    ru: torch.Tensor  # (B, N) residual u - u_obs
-    rv: torch.Tensor  # (B, N) residual v - v_obs
+    inv_z: torch.Tensor  # (B, N), 1/|Z| (clamped; the callers check cheirality)
+    n: torch.Tensor  # (B, 3, N) (X/Z, Y/Z, 1)
+    e: torch.Tensor  # (B, 2, N) (u - cx, v - cy) of the projection
+    r: torch.Tensor  # (B, 2, N) residual (u, v) - (u, v)_obs
+    p: torch.Tensor  # (B, 3, N) Z (d pi / dX)^T r = (fx r_u, s r_u + fy r_v, -(e . r))
+    # the buffers n, inv_z and p live in (for _second_order_terms, which fills the rest)
+    left: torch.Tensor  # (B, 4, N) (x_n, y_n, 1, 1/|Z|)
+    right: torch.Tensor  # (B, 9, N) (n x p, p / |Z|, p)
+    kf: tuple[torch.Tensor, torch.Tensor, torch.Tensor]  # fx, fy, s of K, each (B, 1)
+
+    @property
+    def xn(self) -> torch.Tensor:
+        return self.n[:, 0]
+
+    @property
+    def yn(self) -> torch.Tensor:
+        return self.n[:, 1]
+
+    @property
+    def eu(self) -> torch.Tensor:
+        return self.e[:, 0]
+
+    @property
+    def ev(self) -> torch.Tensor:
+        return self.e[:, 1]
+
+    @property
+    def ru(self) -> torch.Tensor:
+        return self.r[:, 0]
+
+    @property
+    def rv(self) -> torch.Tensor:
+        return self.r[:, 1]
 
 
 def _geometry(
     x: torch.Tensor, uv_obs: torch.Tensor, K: torch.Tensor, R: torch.Tensor, t: torch.Tensor
 ) -> _Geometry:
     """x (B, 3, N), uv_obs (B, 2, N)."""
+    B, _, N = x.shape
     X = torch.baddbmm(t[:, :, None], R, x)
     # (bool-mask ops are several times slower than arithmetic on CPU, so none here: points
     # behind the camera get a finite stand-in depth |Z|; the callers check cheirality)
-    inv_z = X[:, 2].abs().clamp_min(1e-12).reciprocal()
-    xn, yn = X[:, 0] * inv_z, X[:, 1] * inv_z
+    left = x.new_empty(B, 4, N)
+    n, inv_z = left[:, :3], left[:, 3]
+    torch.reciprocal(X[:, 2].abs().clamp_min_(1e-12), out=inv_z)
+    n[:, 2] = 1.0
+    torch.mul(X[:, :2], inv_z[:, None], out=n[:, :2])
+    # (elementwise, not bmm: small-matrix bmm is slow, worse with out=)
     fx, fy, s = K[:, 0, 0, None], K[:, 1, 1, None], K[:, 0, 1, None]
-    eu = fx * xn + s * yn
-    ev = fy * yn
-    ru = eu + (K[:, 0, 2, None] - uv_obs[:, 0])
-    rv = ev + (K[:, 1, 2, None] - uv_obs[:, 1])
-    return _Geometry(X, inv_z, xn, yn, eu, ev, ru, rv)
+    xn, yn = n[:, 0], n[:, 1]
+    e = x.new_empty(B, 2, N)
+    torch.mul(xn, fx, out=e[:, 0]).addcmul_(yn, s)
+    torch.mul(yn, fy, out=e[:, 1])
+    r = torch.sub(e, uv_obs).add_(K[:, :2, 2:])
+    right = x.new_empty(B, 9, N)
+    p = right[:, 6:9]
+    torch.mul(r[:, 0], fx, out=p[:, 0])
+    torch.mul(r[:, 1], fy, out=p[:, 1]).addcmul_(r[:, 0], s)
+    torch.sum(e * r, 1, out=p[:, 2]).neg_()
+    return _Geometry(X, inv_z, n, e, r, p, left, right, (fx, fy, s))
 
 
 def _jacobian(K: torch.Tensor, g: _Geometry) -> tuple[torch.Tensor, torch.Tensor]:
@@ -143,45 +187,173 @@ def _monomial_basis() -> torch.Tensor:
 _BASIS = _monomial_basis()
 
 
-def _jacobian_coefficients(K: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """(C_u, C_v), each (B, 6, 9), for intrinsics K (B, 3, 3)."""
-    params = torch.stack([K[:, 0, 0], K[:, 1, 1], K[:, 0, 1]], -1)  # (B, 3): fx, fy, s
-    C = (params @ _BASIS.to(K).flatten(1)).reshape(-1, 12, 9)
-    return C[:, :6], C[:, 6:]
-
-
 def _lift(w: torch.Tensor) -> torch.Tensor:
     """+inf where the weight is 0, else 0: adding it to Z leaves only weighted points' depths."""
     return torch.zeros_like(w).masked_fill(w == 0, float("inf"))
+
+
+# The solver's linearisation reads everything from one moment matrix. With the per-point
+# rows a = (1, x_n, y_n, x_n^2, x_n y_n, y_n^2, 1/Z, x_n/Z, y_n/Z, r_u, r_v) (the monomials
+# phi and the residual) scaled by sqrt(w_i), G = sum_i a_i a_i^T (one bmm over the points)
+# holds Phi = G[:9, :9], q = G[:9, 9:] and the cost G[9, 9] + G[10, 10]; the Hessian
+# C_u Phi C_u^T + C_v Phi C_v^T, the gradient and the cost are then one fixed linear map of
+# G (it depends only on K), applied by one more tiny bmm.
+class _Problem(NamedTuple):
+    """Per-solve constants of :func:`_linearize` (x (B,3,N), uv (B,2,N)), and the scratch
+    rows with the views into them that every linearisation writes (made once: every
+    indexing op costs a dispatch)."""
+
+    x: torch.Tensor
+    sw: torch.Tensor | None  # (B, N) sqrt of the weights; None: unit weights
+    sw_col: torch.Tensor | None  # (B, 1, N)
+    fx: torch.Tensor  # (B, 1)
+    fy: torch.Tensor  # (B, 1)
+    s: torch.Tensor  # (B, 1) skew
+    cu: torch.Tensor  # (B, N) cx - u_obs: r_u = fx x_n + s y_n + cu
+    cv: torch.Tensor  # (B, N) cy - v_obs: r_v = fy y_n + cv
+    gmap: torch.Tensor  # (B, 121, 43): G -> (hess (36), grad (6), cost); (121, 43) if K is shared
+    lift: torch.Tensor | None  # (B, N) see _lift; None: no zero weights to lift
+    rows: torch.Tensor  # (B, 11, N) scratch for the rows a_i
+    rows_t: torch.Tensor  # (B, N, 11) its transpose (a view)
+    views: tuple[torch.Tensor, ...]  # see _prepare
+    xy: torch.Tensor  # (B, 2, N) (x_n, y_n): rows 1-2 of `rows`, or scratch when weighted
+    xy_views: tuple[torch.Tensor, ...]  # x_n (B, N), y_n (B, N), x_n (B, 1, N)
+
+
+def _moment_map_basis() -> torch.Tensor:
+    """(10, 121 * 43): the map of :func:`_moment_map` as a linear function of the
+    monomials ``(fx^2, fy^2, s^2, fx fy, fx s, fy s, fx, fy, s, 1)`` of the intrinsics."""
+    E = _BASIS.reshape(3, 2, 6, 9)  # (param, u/v, i, k): C_c = sum_p param_p E[p, c]
+    M = torch.zeros(10, 11, 11, 43, dtype=torch.float64)
+    # hess_ij = 2 sum_kl (Cu_ik Cu_jl + Cv_ik Cv_jl) Phi_kl, quadratic in the params
+    quad = 2.0 * torch.einsum("pcik,qcjl->pqklij", E, E).reshape(3, 3, 9, 9, 36)
+    for m, (p, q) in enumerate([(0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2)]):
+        M[m, :9, :9, :36] = quad[p, q] if p == q else quad[p, q] + quad[q, p]
+    # grad_i = 2 sum_k (Cu_ik q_ku + Cv_ik q_kv), q_k = G[k, 9:]; linear in the params
+    for p in range(3):
+        M[6 + p, :9, 9, 36:42] = 2.0 * E[p, 0].T
+        M[6 + p, :9, 10, 36:42] = 2.0 * E[p, 1].T
+    M[9, 9, 9, 42] = 1.0  # cost
+    M[9, 10, 10, 42] = 1.0
+    return M.reshape(10, -1)
+
+
+_MOMENT_MAP = _moment_map_basis()
+
+
+def _moment_map(K: torch.Tensor) -> torch.Tensor:
+    """(B, 121, 43): ``G.flatten(1) @ map = (hess.flatten(1), grad, cost)``."""
+    fx, fy, s = K[:, 0, 0], K[:, 1, 1], K[:, 0, 1]
+    mono = torch.stack(
+        [fx * fx, fy * fy, s * s, fx * fy, fx * s, fy * s, fx, fy, s, torch.ones_like(fx)], -1
+    )
+    return (mono @ _MOMENT_MAP.to(K)).view(-1, 121, 43)
+
+
+def _prepare(
+    x: torch.Tensor, uv: torch.Tensor, K: torch.Tensor, w: torch.Tensor | None
+) -> _Problem:
+    B, _, N = x.shape
+    cu = K[:, 0, 2:] - uv[:, 0]
+    cv = K[:, 1, 2:] - uv[:, 1]
+    a = x.new_empty(B, 11, N)
+    if w is None:
+        sw = sw_col = lift = None
+        a[:, 0] = 1.0
+        xy = a[:, 1:3]
+    else:
+        sw = w.sqrt()
+        sw_col = sw[:, None]
+        lift = _lift(w)
+        a[:, 0] = sw
+        xy = x.new_empty(B, 2, N)
+    fx, fy, s = K[:, 0, 0, None], K[:, 1, 1, None], K[:, 0, 1, None]
+    # one K for the whole batch (expanded, stride 0): one map, applied by one mm
+    gmap = _moment_map(K[:1])[0] if K.stride(0) == 0 else _moment_map(K)
+    # views: 1/|Z| slot, (x_n, y_n) slot, r_u, r_v, (r_u, r_v), (x_n^2, x_n y_n), y_n^2,
+    # (x_n/Z, y_n/Z), row 2 (y_n, times sqrt(w))
+    views = (
+        a[:, 6],
+        a[:, 1:3],
+        a[:, 9],
+        a[:, 10],
+        a[:, 9:11],
+        a[:, 3:5],
+        a[:, 5],
+        a[:, 7:9],
+        a[:, 2],
+    )
+    xy_views = (xy[:, 0], xy[:, 1], xy[:, :1])
+    return _Problem(
+        x,
+        sw,
+        sw_col,
+        fx,
+        fy,
+        s,
+        cu,
+        cv,
+        gmap,
+        lift,
+        a,
+        a.transpose(1, 2),
+        views,
+        xy,
+        xy_views,
+    )
 
 
 def _linearize(
     x: torch.Tensor,
     uv_obs: torch.Tensor,
     K: torch.Tensor,
-    w: torch.Tensor,
+    w: torch.Tensor | None,
     R: torch.Tensor,
     t: torch.Tensor,
-    C: tuple[torch.Tensor, torch.Tensor] | None = None,
-    unweighted_behind: torch.Tensor | None = None,
+    prob: _Problem | None = None,
 ) -> _Linearization:
-    """Cost, gradient, Gauss-Newton Hessian and cheirality at (R, t); x (B,3,N), uv (B,2,N)."""
-    Cu, Cv = _jacobian_coefficients(K) if C is None else C
-    g = _geometry(x, uv_obs, K, R, t)
-    xn, yn, iz, ru, rv = g.xn, g.yn, g.inv_z, g.ru, g.rv
-    phi = torch.stack(
-        [torch.ones_like(xn), xn, yn, xn * xn, xn * yn, yn * yn, iz, xn * iz, yn * iz], 1
-    )
-    w2 = 2.0 * w
-    Phi = (phi * w2[:, None, :]) @ phi.transpose(1, 2)  # (B, 9, 9), already times 2
-    q = phi @ torch.stack([w2 * ru, w2 * rv], 2)  # (B, 9, 2)
-    hess = Cu @ Phi @ Cu.transpose(1, 2) + Cv @ Phi @ Cv.transpose(1, 2)
-    grad = (Cu @ q[:, :, :1] + Cv @ q[:, :, 1:])[..., 0]
-    cost = (w * (ru * ru + rv * rv)).sum(-1)
+    """Cost, gradient, Gauss-Newton Hessian and cheirality at (R, t); x (B,3,N), uv (B,2,N).
+
+    ``w`` None means unit weights; ``prob`` (from :func:`_prepare`) caches the per-solve
+    constants and scratch buffers."""
+    p = _prepare(x, uv_obs, K, w) if prob is None else prob
+    return _linearize_rt(p, torch.cat([R, t[:, :, None]], -1))
+
+
+def _linearize_rt(p: _Problem, Rt: torch.Tensor) -> _Linearization:
+    """:func:`_linearize` at the pose ``[R | t]`` (B, 3, 4)."""
+    a = p.rows
+    v_iz, v_xy, v_ru, v_rv, v_r, v_sq, v_y2, v_z, v_y = p.views
+    xn, yn, xn_col = p.xy_views
+    X = torch.baddbmm(Rt[:, :, 3:], Rt[:, :, :3], p.x)
+    Z = X[:, 2]
+    # (bool-mask ops are several times slower than arithmetic on CPU, so none here: points
+    # behind the camera get a finite stand-in depth |Z|; cheirality is checked below)
+    z_abs = Z.abs().clamp_min_(1e-12)
+    # (elementwise ops with out= write straight into the rows; small-matrix bmm would not)
+    if p.sw is None:
+        iz = torch.reciprocal(z_abs, out=v_iz)
+    else:
+        iz = z_abs.reciprocal_()
+    iz_col = iz[:, None]
+    torch.mul(X[:, :2], iz_col, out=p.xy)
+    torch.addcmul(p.cu, p.fx, xn, out=v_ru).addcmul_(p.s, yn)
+    torch.addcmul(p.cv, p.fy, yn, out=v_rv)
+    if p.sw is not None and p.sw_col is not None:
+        v_r.mul_(p.sw_col)
+        torch.mul(p.xy, p.sw_col, out=v_xy)
+        torch.mul(iz, p.sw, out=v_iz)
+    torch.mul(v_xy, xn_col, out=v_sq)
+    torch.mul(v_y, yn, out=v_y2)
+    torch.mul(v_xy, iz_col, out=v_z)
+    G = torch.bmm(a, p.rows_t)
+    if p.gmap.dim() == 2:
+        out = G.view(-1, 121) @ p.gmap
+    else:
+        out = torch.bmm(G.view(-1, 1, 121), p.gmap).view(-1, 43)
     # every weighted point in front: zero-weight points are lifted out of the minimum
-    lift = _lift(w) if unweighted_behind is None else unweighted_behind
-    ok = (g.X[:, 2] + lift).amin(-1) > 0
-    return _Linearization(cost, grad, hess, ok)
+    ok = (Z if p.lift is None else Z + p.lift).amin(-1) > 0
+    return _unpack(out, ok)
 
 
 def exact_hessian(
@@ -213,92 +385,133 @@ def exact_hessian(
     return H + _second_order_terms(K, w, g)
 
 
-def _curvature_vectors(K: torch.Tensor, g: _Geometry) -> tuple[torch.Tensor, torch.Tensor]:
-    """``c = (d pi / dX)^T r`` and ``a`` with ``sum_k r_k d^2 pi_k / dX^2 = e_z a^T + a e_z^T``,
-    both (B, 3, N)."""
-    fx, fy, s = K[:, 0, 0, None], K[:, 1, 1, None], K[:, 0, 1, None]
-    m0, m1, re = fx * g.ru, s * g.ru + fy * g.rv, g.ru * g.eu + g.rv * g.ev
-    iz = g.inv_z[:, None, :]
-    c = torch.stack([m0, m1, -re], 1) * iz
-    a = torch.stack([-m0, -m1, re], 1) * (iz * iz)
-    return c, a
+def _second_order_terms(K: torch.Tensor, w: torch.Tensor | None, g: _Geometry) -> torch.Tensor:
+    """``sum_i 2 w_i M_i``: the exact Hessian minus the Gauss-Newton one, (B, 6, 6).
+
+    With ``n = (x_n, y_n, 1)`` and ``p`` of :class:`_Geometry`: ``c = p / Z``,
+    ``c X^T = p n^T``, ``a = -p / Z^2`` and ``beta = [X x a; a] = -(1/Z) [n x p; p / Z]``;
+    the rows ``(Y, -X, 1) / Z``-weighted sums of ``[n x p; p/Z]`` and the moments
+    ``sum 2 w p n^T`` all come from one bmm of ``(x_n, y_n, 1, 1/Z)`` against
+    ``[n x p; p/Z; p]``."""
+    B = g.X.shape[0]
+    xn, yn, iz, p = g.xn, g.yn, g.inv_z, g.p
+    p0, p1, p2 = p[:, 0], p[:, 1], p[:, 2]
+    right = g.right  # its rows 6-8 are p
+    torch.mul(yn, p2, out=right[:, 0]).sub_(p1)  # n x p
+    torch.addcmul(p0, xn, p2, value=-1.0, out=right[:, 1])
+    torch.mul(xn, p1, out=right[:, 2]).addcmul_(yn, p0, value=-1.0)
+    torch.mul(p, iz[:, None], out=right[:, 3:6])
+    left = g.left if w is None else g.left * w[:, None]  # (x_n, y_n, 1, 1/Z), weighted
+    T = left @ right.transpose(1, 2)  # (B, 4, 9)
+    return (T.view(B, 36) @ _SECOND_ORDER_MAP.to(T)).view(B, 6, 6)
 
 
-def _second_order_terms(
-    K: torch.Tensor,
-    w: torch.Tensor,
-    g: _Geometry,
-    curvature: tuple[torch.Tensor, torch.Tensor] | None = None,
-) -> torch.Tensor:
-    """``sum_i 2 w_i M_i``: the exact Hessian minus the Gauss-Newton one, (B, 6, 6)."""
-    c, a = _curvature_vectors(K, g) if curvature is None else curvature
-    w2 = 2.0 * w
-    # rotation block: sym(c X^T)
-    cX = (c * w2[:, None, :]) @ g.X.transpose(1, 2)
-    # projection terms: alpha = [X x e_z; e_z] = (Y, -X, 0, 0, 0, 1), beta = [X x a; a]
-    beta = torch.cat([torch.cross(g.X, a, dim=1), a], 1)  # (B, 6, N)
-    alpha_w = torch.stack([g.X[:, 1] * w2, -g.X[:, 0] * w2], 1)  # nonzero rows 0, 1 and 5
-    ab = beta.new_zeros(beta.shape[0], 6, 6)
-    ab[:, :2] = alpha_w @ beta.transpose(1, 2)
-    ab[:, 5] = (beta * w2[:, None, :]).sum(-1)
+def _assemble_second_order(T: torch.Tensor) -> torch.Tensor:
+    """M (B, 6, 6) from ``T = sum w (x_n, y_n, 1, 1/Z) [n x p; p/Z; p]^T`` (B, 4, 9): rows
+    0, 1, 5 of ``alpha beta^T`` are ``-T[1], T[0], -T[3]`` (first six columns), and
+    ``sum p n^T`` is ``T[:3, 6:9]^T``; with the factor 2 of ``2 w``."""
+    T = 2.0 * T
+    ab = T.new_zeros(T.shape[0], 6, 6)
+    ab[:, 0] = -T[:, 1, :6]
+    ab[:, 1] = T[:, 0, :6]
+    ab[:, 5] = -T[:, 3, :6]
     M = ab + ab.transpose(-1, -2)
+    cX = T[:, :3, 6:9]  # cX^T: [j, i] = sum 2 w n_j p_i
     M[:, :3, :3] += 0.5 * (cX + cX.transpose(-1, -2))
     return M
+
+
+# the assembly is linear in T: applied as one (36, 36) matrix
+_SECOND_ORDER_MAP = _assemble_second_order(torch.eye(36, dtype=torch.float64).view(36, 4, 9)).view(
+    36, 36
+)
+
+
+def _hat(v: torch.Tensor) -> torch.Tensor:
+    return (v @ _HAT.to(v)).view(-1, 3, 3)
 
 
 def _stationarity_vjp(
     x: torch.Tensor,
     uv_obs: torch.Tensor,
     K: torch.Tensor,
-    w: torch.Tensor,
+    w: torch.Tensor | None,
     R: torch.Tensor,
     t: torch.Tensor,
     v: torch.Tensor,
     geometry: _Geometry | None = None,
-    curvature: tuple[torch.Tensor, torch.Tensor] | None = None,
     needs: tuple[bool, bool, bool, bool] = (True, True, True, True),
+    cost_grad: torch.Tensor | None = None,
+    points_first: bool = False,
 ) -> tuple[torch.Tensor | None, torch.Tensor | None, torch.Tensor | None, torch.Tensor | None]:
     """Closed-form gradient of ``S = sum_b v_b . g_b`` wrt (x, uv_obs, K, w); ``None`` for
-    the inputs whose entry in ``needs`` is False.
+    the inputs whose entry in ``needs`` is False (and for ``w`` when it is None: unit
+    weights). With ``cost_grad`` (B,) it is the gradient of ``S + sum_b cost_grad_b C_b``
+    (``C`` the cost, its partial derivatives at the fixed pose: ``dC/dw = |r|^2``,
+    ``dC/du_obs = -2 w r``, ``dC/dX = 2 w c``). With ``points_first`` the gradients wrt x
+    and uv_obs come laid out (B, N, 3) and (B, N, 2).
 
     Per point ``S_i = 2 w_i r_i . q_i`` with ``q = D a``, ``D = d pi / dX`` and
     ``a = v_w x X + v_t``; so ``dS/dw = 2 r . q``, ``dS/du_obs = -2 w q`` and
     ``dS/dX = 2 w (D^T q + G a - v_w x c)`` with ``c = D^T r`` and
     ``G = sum_k r_k d^2 pi_k / dX^2 = e_z a_c^T + a_c e_z^T``; ``dS/dx = R^T dS/dX``.
+    In the variables of :class:`_Geometry` (``b = a / Z``, ``c = p / Z``,
+    ``a_c = -p / Z^2``): ``q = K_2 (b_{xy} - n_{xy} b_z)`` and
+    ``dS/dX = (2 w / Z) ([K_2^T q; -e . q] - p b_z - v_w x p - e_z (p . b))``.
     The intrinsics enter through ``pi`` and ``D`` (fx, s, cx, fy, cy; the other entries of
     K are not used by the model and get zero). The tests check it against autograd through a
     plain restatement of ``S``.
     """
     g = _geometry(x, uv_obs, K, R, t) if geometry is None else geometry
-    fx, fy, s = K[:, 0, 0, None], K[:, 1, 1, None], K[:, 0, 1, None]
-    iz = g.inv_z
-    a = torch.cross(v[:, :3, None].expand_as(g.X), g.X, dim=1) + v[:, 3:, None]  # (B, 3, N)
-    a0, a1, a2 = a[:, 0], a[:, 1], a[:, 2]
-    du = (fx * a0 + s * a1 - g.eu * a2) * iz
-    dv = (fy * a1 - g.ev * a2) * iz
-    w2 = 2.0 * w
+    iz, n, p = g.inv_z, g.n, g.p
+    fx, fy, s = g.kf
+    B, _, N = g.X.shape
+    Aw = _hat(v[:, :3])
+    b = torch.baddbmm(v[:, 3:, None], Aw, g.X).mul_(iz[:, None])  # (v_w x X + v_t) / Z
+    bz = b[:, 2:]
+    d = torch.addcmul(b[:, :2], n[:, :2], bz, value=-1.0)
+    q = g.X.new_empty(B, 2, N)  # D a = K_2 d
+    torch.mul(d[:, 0], fx, out=q[:, 0]).addcmul_(d[:, 1], s)
+    torch.mul(d[:, 1], fy, out=q[:, 1])
+    w2: torch.Tensor | float = 2.0 if w is None else (2.0 * w)[:, None]
+    gc = None if cost_grad is None else cost_grad[:, None, None]
     grad_x = grad_uv = gK = grad_w = None
-    if needs[3]:
-        grad_w = 2.0 * (g.ru * du + g.rv * dv)
+    if needs[3] and w is not None:
+        qw = q if gc is None else torch.addcmul(q, g.r, gc, value=0.5)
+        grad_w = 2.0 * (g.r * qw).sum(1)
     if needs[1]:
-        grad_uv = torch.stack([-w2 * du, -w2 * dv], 1)
+        qu = q if gc is None else torch.addcmul(q, g.r, gc)
+        if points_first:  # one strided pass writes the (B, N, 2) layout
+            grad_uv = q.new_empty(B, N, 2)
+            ws = -w2.transpose(1, 2) if isinstance(w2, torch.Tensor) else -w2
+            torch.mul(qu.transpose(1, 2), ws, out=grad_uv)
+        else:
+            grad_uv = qu * (-w2) if isinstance(w2, torch.Tensor) else -w2 * qu
     if needs[0]:
-        c, ac = _curvature_vectors(K, g) if curvature is None else curvature
-        # D^T q with D rows (fx, s, -eu)/Z and (0, fy, -ev)/Z
-        dtq = torch.stack([fx * du, s * du + fy * dv, -(g.eu * du + g.ev * dv)], 1)
-        Ga = ac * a2[:, None, :]
-        Ga[:, 2] += (ac * a).sum(1)
-        vc = torch.cross(v[:, :3, None].expand_as(c), c, dim=1)
-        grad_X = (dtq * iz[:, None, :] + Ga - vc) * w2[:, None, :]
-        grad_x = R.transpose(1, 2) @ grad_X
+        G = torch.baddbmm(p * bz, Aw, p, beta=-1.0, alpha=-1.0)  # -p b_z - v_w x p
+        if gc is not None:
+            G.addcmul_(p, gc)
+        G[:, 0].addcmul_(q[:, 0], fx)  # + K_2^T q
+        G[:, 1].addcmul_(q[:, 0], s).addcmul_(q[:, 1], fy)
+        G[:, 2] -= (g.e * q).sum(1) + (p * b).sum(1)
+        scale = iz * 2.0 if w is None else iz * (2.0 * w)
+        G *= scale[:, None]
+        grad_x = G.transpose(1, 2) @ R if points_first else R.transpose(1, 2) @ G
     if needs[2]:
+        left = torch.cat([q, g.r], 1)
+        if isinstance(w2, torch.Tensor):
+            left = left * w2
+        P = (2.0 if w is None else 1.0) * (left @ torch.cat([n, d], 1).transpose(1, 2))
         gK = torch.zeros_like(K)
-        a0z, a1z, a2z = a0 * iz, a1 * iz, a2 * iz
-        gK[:, 0, 0] = (w2 * (g.xn * du + g.ru * (a0z - g.xn * a2z))).sum(-1)
-        gK[:, 0, 1] = (w2 * (g.yn * du + g.ru * (a1z - g.yn * a2z))).sum(-1)
-        gK[:, 0, 2] = (w2 * du).sum(-1)
-        gK[:, 1, 1] = (w2 * (g.yn * dv + g.rv * (a1z - g.yn * a2z))).sum(-1)
-        gK[:, 1, 2] = (w2 * dv).sum(-1)
+        gK[:, 0, 0] = P[:, 0, 0] + P[:, 2, 3]
+        gK[:, 0, 1] = P[:, 0, 1] + P[:, 2, 4]
+        gK[:, 0, 2] = P[:, 0, 2]
+        gK[:, 1, 1] = P[:, 1, 1] + P[:, 3, 4]
+        gK[:, 1, 2] = P[:, 1, 2]
+        if gc is not None:
+            gc1 = gc[:, 0]
+            gK[:, 0] += gc1 * P[:, 2, :3]
+            gK[:, 1, 1:] += gc1 * P[:, 3, 1:3]
     return grad_x, grad_uv, gK, grad_w
 
 
@@ -312,10 +525,9 @@ def _hat_basis() -> torch.Tensor:
 _HAT = _hat_basis()
 
 
-def _retract(
-    R: torch.Tensor, t: torch.Tensor, delta: torch.Tensor
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """``R <- Exp(dw) R, t <- Exp(dw) t + dt`` for the solver's (detached) steps.
+def _retract(Rt: torch.Tensor, delta: torch.Tensor) -> torch.Tensor:
+    """``R <- Exp(dw) R, t <- Exp(dw) t + dt`` on ``[R | t]`` (B, 3, 4), for the solver's
+    (detached) steps.
 
     Rodrigues with ``sin(th)/th = sinc(th/pi)`` and ``(1 - cos th)/th^2 =
     sinc(th/(2 pi))^2 / 2``, exact down to ``th = 0``; a few fused ops, as this runs in
@@ -324,26 +536,66 @@ def _retract(
     """
     dw = delta[:, :3]
     theta = dw.norm(dim=-1)[:, None, None]
-    W = (dw @ _HAT.to(dw)).view(-1, 3, 3)
-    a = torch.sinc(theta / math.pi)
-    b = 0.5 * torch.sinc(theta / (2 * math.pi)).square()
-    dR = a * W + b * (W @ W) + torch.eye(3, dtype=dw.dtype, device=dw.device)
-    return dR @ R, (dR @ t[..., None])[..., 0] + delta[:, 3:]
+    W = _hat(dw)
+    a = torch.sinc(theta * (1 / math.pi))
+    b = 0.5 * torch.sinc(theta * (0.5 / math.pi)).square()
+    dR = torch.baddbmm(a * W, b * W, W)
+    dR.diagonal(dim1=-2, dim2=-1).add_(1.0)
+    out = dR @ Rt
+    out[:, :, 3] += delta[:, 3:]
+    return out
+
+
+def _rotation_log(R: torch.Tensor) -> torch.Tensor:
+    """:func:`~diffreg_ops.matrix_to_axis_angle` of (B, 3, 3) rotations, without autograd:
+    its general and small-angle regimes in a few ops; the whole batch goes to it where any
+    angle exceeds 2 pi / 3 (its near-pi regime)."""
+    Rf = R.flatten(1)
+    v = Rf[:, [7, 2, 3]] - Rf[:, [5, 6, 1]]  # vee(R - R^T)
+    cos = 0.5 * (Rf[:, [0, 4, 8]].sum(-1) - 1.0)
+    if bool((cos < -0.5).any()):
+        return matrix_to_axis_angle(R)
+    sin2 = 0.25 * (v * v).sum(-1)
+    sin = sin2.sqrt()
+    small = (sin2 < 1e-8) & (cos > 0)
+    factor = torch.where(
+        small,
+        1.0 + sin2 / 6.0 + 0.075 * sin2 * sin2,
+        torch.atan2(sin, cos) / torch.where(small, 1.0, sin),
+    )
+    return (0.5 * factor)[:, None] * v
+
+
+def _log_jacobian_t(phi: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
+    """``J^T g`` for ``J = d log(Exp(dw) Exp(phi)) / d dw = J_l^{-1}(phi)`` (the inverse left
+    Jacobian of SO(3)): ``J^T = I + [phi]_x / 2 + c [phi]_x^2`` with
+    ``c = (1 - (th / 2) cot(th / 2)) / th^2`` (1/12 at 0, finite up to pi)."""
+    th2 = (phi * phi).sum(-1, keepdim=True)
+    small = th2 < 1e-6
+    th = torch.where(small, torch.ones_like(th2), th2).sqrt()
+    half = 0.5 * th
+    c_big = (1.0 - half * torch.cos(half) / torch.sin(half)) / torch.where(small, 1.0, th2)
+    c = torch.where(small, 1.0 / 12.0 + th2 / 720.0, c_big)
+    pg = torch.linalg.cross(phi, g)
+    return g + 0.5 * pg + c * torch.linalg.cross(phi, pg)
 
 
 def _solve(A: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """Batched ``A^{-1} b`` that never raises; zero where the system is singular."""
     sol, info = torch.linalg.solve_ex(A, b[..., None])
     sol = sol[..., 0]
-    ok = (info == 0) & torch.isfinite(sol).all(-1)
-    return torch.where(ok[:, None], sol, torch.zeros_like(sol))
+    ok = (info == 0) & (sol.sum(-1) * 0 == 0)  # (NaN and inf times 0 are NaN)
+    return torch.where(ok[:, None], sol, 0.0)
 
 
-def _scaled_min_eig(H: torch.Tensor) -> torch.Tensor:
+def _well_conditioned(H: torch.Tensor, tol: float = 1e-10) -> torch.Tensor:
+    """The smallest eigenvalue of the Jacobi-scaled ``H`` exceeds ``tol``: a Cholesky
+    factorisation of ``H_s - tol I`` exists (cheaper than ``eigvalsh``)."""
     d = torch.diagonal(H, dim1=-2, dim2=-1).clamp_min(torch.finfo(H.dtype).tiny).rsqrt()
-    Hs = H * d[:, :, None] * d[:, None, :]
-    Hs = torch.where(torch.isfinite(Hs), Hs, torch.zeros_like(Hs))
-    return torch.linalg.eigvalsh(Hs)[:, 0]
+    Hs = H * (d[:, :, None] * d[:, None, :])
+    Hs.diagonal(dim1=-2, dim2=-1).sub_(tol)
+    # (a NaN or inf entry fails the factorisation: LAPACK's potrf stops at a NaN pivot)
+    return (torch.linalg.cholesky_ex(Hs)[1] == 0) & (Hs.sum((1, 2)) * 0 == 0)
 
 
 def _newton_decrement(lin: _Linearization) -> torch.Tensor:
@@ -351,7 +603,7 @@ def _newton_decrement(lin: _Linearization) -> torch.Tensor:
 
 
 def _is_stationary(
-    lin: _Linearization, w: torch.Tensor, rtol: float = 1e-14, atol: float = 1e-24
+    lin: _Linearization, w: torch.Tensor | int, rtol: float = 1e-14, atol: float = 1e-24
 ) -> torch.Tensor:
     """The cost decrease a Newton step still promises is at round-off level.
 
@@ -360,55 +612,60 @@ def _is_stationary(
     px^2 per unit weight for noise-free problems) are what the polish aims at, so that the
     implicit function theorem holds to working precision. ``converged`` uses looser ones.
     """
-    return _newton_decrement(lin) <= rtol * lin.cost + atol * w.sum(-1)
+    wsum = w if isinstance(w, int) else w.sum(-1)  # an int: that many unit weights
+    return _newton_decrement(lin) <= rtol * lin.cost + atol * wsum
 
 
 def _select(mask: torch.Tensor, new: _Linearization, old: _Linearization) -> _Linearization:
-    return _Linearization(
-        *(torch.where(_expand(mask, a), b, a) for a, b in zip(old, new, strict=True))
-    )
+    if new.packed is None or old.packed is None:
+        return _Linearization(
+            *(torch.where(_expand(mask, a), b, a) for a, b in zip(old[:4], new[:4], strict=True))
+        )
+    packed = torch.where(mask[:, None], new.packed, old.packed)
+    return _unpack(packed, torch.where(mask, new.front, old.front))
 
 
 def _levenberg_marquardt(
     x: torch.Tensor,
     uv: torch.Tensor,
     K: torch.Tensor,
-    w: torch.Tensor,
+    w: torch.Tensor | None,
     R: torch.Tensor,
     t: torch.Tensor,
     max_iters: int,
     polish_iters: int,
-) -> tuple[torch.Tensor, torch.Tensor, _Linearization]:
-    C = _jacobian_coefficients(K)
-    lift = _lift(w)
-    lin = _linearize(x, uv, K, w, R, t, C, lift)
-    eye6 = torch.eye(6, dtype=x.dtype, device=x.device)
+) -> tuple[torch.Tensor, _Linearization]:
+    """The solver; returns the pose as [R | t] (B, 3, 4) and its linearisation."""
+    prob = _prepare(x, uv, K, w)
+    # the pose is carried as one (B, 3, 4) [R | t] and the linearisation as one packed
+    # (B, 43) tensor, so that the per-sample accept/reject is two `where`s
+    Rt = torch.cat([R, t[:, :, None]], -1)
+    lin = _linearize_rt(prob, Rt)
     lam = torch.full_like(lin.cost, 1e-6)  # damping relative to diag(H); 0 = Gauss-Newton
     failed = ~torch.isfinite(lin.cost)
-    wsum = w.sum(-1)
+    wsum: torch.Tensor | float = float(x.shape[-1]) if w is None else w.sum(-1)
+    atol_polish, atol_stop = 1e-18 * wsum, 1e-24 * wsum
     for _ in range(max_iters + polish_iters):
         diag = torch.diagonal(lin.hess, dim1=-2, dim2=-1)
         damp = diag.clamp_min(1e-12 * diag.amax(-1, keepdim=True).clamp_min(1e-300))
-        step = -_solve(lin.hess + (lam[:, None] * damp)[:, :, None] * eye6, lin.grad)
+        step = _solve(lin.hess + torch.diag_embed(lam[:, None] * damp), -lin.grad)
         # -g.step = g^T (H + lam D)^-1 g: the Newton decrement, up to the (tiny) damping
         decrement = -(lin.grad * step).sum(-1)
         # close to the optimum: undamped Gauss-Newton polish (drives the gradient to
         # round-off, which the implicit function theorem needs)
-        lam = torch.where(decrement <= 1e-10 * lin.cost + 1e-18 * wsum, torch.zeros_like(lam), lam)
-        active = ~failed & ~(decrement <= 1e-14 * lin.cost + 1e-24 * wsum)
+        lam = torch.where(decrement <= 1e-10 * lin.cost + atol_polish, 0.0, lam)
+        active = ~(decrement <= 1e-14 * lin.cost + atol_stop) & ~failed
         if not bool(active.any()):
             break
-        R_new, t_new = _retract(R, t, step)
-        new = _linearize(x, uv, K, w, R_new, t_new, C, lift)
-        accept = active & new.front & torch.isfinite(new.cost)
-        accept = accept & (new.cost <= lin.cost * (1 + 1e-12) + 1e-30)
-        R = torch.where(accept[:, None, None], R_new, R)
-        t = torch.where(accept[:, None], t_new, t)
+        Rt_new = _retract(Rt, step)
+        new = _linearize_rt(prob, Rt_new)
+        accept = active & new.front & (new.cost <= lin.cost * (1 + 1e-12) + 1e-30)  # NaN: no
+        Rt = torch.where(accept[:, None, None], Rt_new, Rt)
         lin = _select(accept, new, lin)
         # samples that are not active keep their state (a sample never depends on others)
         lam = torch.where(accept, lam * 0.1, torch.where(active, (lam * 10).clamp_min(1e-6), lam))
         failed = failed | (lam > 1e12)
-    return R, t, lin
+    return Rt, lin
 
 
 def _expand(mask: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
@@ -432,72 +689,106 @@ def check_correspondences(
 
 
 class _BPnPFunction(torch.autograd.Function):
-    """(x, uv, K, w, R0, t0) -> (R, t, converged); backward by the implicit function theorem."""
+    """(x, uv, K, w, R0, t0, xT, uvT) -> (R, t, rvec, cost, converged); backward by the
+    implicit function theorem (and, for the cost, the envelope theorem: its pose term
+    vanishes at a stationary point). ``x`` (B, N, 3) and ``uv`` (B, N, 2) are the
+    differentiable inputs, ``xT``, ``uvT`` their (detached, contiguous) points-last copies
+    that the solver works on. ``w`` None means unit weights."""
 
     @staticmethod
     def forward(
         x: torch.Tensor,
         uv: torch.Tensor,
         K: torch.Tensor,
-        w: torch.Tensor,
+        w: torch.Tensor | None,
         R0: torch.Tensor,
         t0: torch.Tensor,
+        xT: torch.Tensor,
+        uvT: torch.Tensor,
         max_iters: int,
         polish_iters: int,
         hessian: str,
-    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-        R, t, lin = _levenberg_marquardt(x, uv, K, w, R0, t0, max_iters, polish_iters)
-        stationary = _is_stationary(lin, w, rtol=1e-8, atol=1e-16)
-        finite = (
-            torch.isfinite(R).flatten(1).all(-1)
-            & torch.isfinite(t).all(-1)
-            & torch.isfinite(lin.cost)
-        )
-        well_posed = _scaled_min_eig(lin.hess) > 1e-10
-        converged = finite & lin.front & stationary & well_posed
-        eye = torch.eye(3, dtype=R.dtype, device=R.device)
-        R = torch.where(finite[:, None, None], R, eye)
-        t = torch.where(finite[:, None], t, torch.zeros_like(t))
-        return R, t, converged, lin.hess
+    ) -> tuple[torch.Tensor, ...]:
+        # (inference mode: the solver's hundreds of small ops dispatch faster; its outputs
+        # are cloned out of it, so that autograd may save them)
+        with torch.inference_mode():
+            Rt, lin = _levenberg_marquardt(xT, uvT, K, w, R0, t0, max_iters, polish_iters)
+            n_or_w = xT.shape[-1] if w is None else w
+            stationary = _is_stationary(lin, n_or_w, rtol=1e-8, atol=1e-16)
+            # NaN/inf anywhere in R, t or the cost
+            finite = torch.isfinite(Rt.sum((1, 2)) * 0 + lin.cost)
+            well_posed = _well_conditioned(lin.hess)
+            converged = finite & lin.front & stationary & well_posed
+            eye = torch.eye(3, 4, dtype=Rt.dtype, device=Rt.device)  # [I | 0]
+            Rt = torch.where(finite[:, None, None], Rt, eye)
+            R, t = Rt[..., :3], Rt[..., 3]
+            cost = torch.where(finite, lin.cost, float("inf"))
+            out = (R, t, _rotation_log(R), cost, converged, lin.hess)
+        return tuple(a.clone() for a in out)
 
     @staticmethod
     def setup_context(ctx: Any, inputs: tuple, output: tuple) -> None:
-        x, uv, K, w, _, _, _, _, hessian = inputs
-        R, t, converged, hess_gn = output
+        _, _, K, w, _, _, xT, uvT, _, _, hessian = inputs
+        R, t, rvec, _, converged, hess_gn = output
         ctx.hessian = hessian
         ctx.mark_non_differentiable(converged, hess_gn)
-        ctx.save_for_backward(x, uv, K, w, R, t, converged, hess_gn)
+        ctx.set_materialize_grads(False)
+        ctx.save_for_backward(xT, uvT, K, w, R, t, rvec, converged, hess_gn)
 
     @staticmethod
     @once_differentiable
     def backward(
-        ctx: Any, grad_R: torch.Tensor, grad_t: torch.Tensor, _grad_conv: Any, _grad_hess: Any
+        ctx: Any,
+        grad_R: torch.Tensor | None,
+        grad_t: torch.Tensor | None,
+        grad_rvec: torch.Tensor | None,
+        grad_cost: torch.Tensor | None,
+        _grad_conv: Any,
+        _grad_hess: Any,
     ) -> tuple:
-        x, uv, K, w, R, t, converged, hess_gn = ctx.saved_tensors
-        # upstream gradient in the tangent space: dR = [dw]_x R, dt = dw x t + dt
-        #   ->  dL/dw = vee(G_R R^T - R G_R^T) + t x G_t,  dL/dt = G_t
-        M = grad_R @ R.transpose(-1, -2)
-        g_w = torch.stack(
-            [M[:, 2, 1] - M[:, 1, 2], M[:, 0, 2] - M[:, 2, 0], M[:, 1, 0] - M[:, 0, 1]], -1
-        )
-        g_w = g_w + torch.cross(t, grad_t, dim=-1)
-        g_xi = torch.cat([g_w, grad_t], -1)
+        x, uv, K, w, R, t, rvec, converged, hess_gn = ctx.saved_tensors
+        n_x, n_uv, n_K, n_w = (bool(n) for n in ctx.needs_input_grad[:4])
+        needs = (n_x, n_uv, n_K, n_w)
         geo = _geometry(x, uv, K, R, t)
-        curvature = _curvature_vectors(K, geo)
-        if ctx.hessian == "exact":
-            H = hess_gn + _second_order_terms(K, w, geo, curvature)
+        if grad_R is None and grad_t is None and grad_rvec is None:
+            v = torch.zeros_like(t).repeat(1, 2)
         else:
-            H = hess_gn
-        v = _solve(H, g_xi)
-        v = torch.where(converged[:, None], v, torch.zeros_like(v))
-        needs = tuple(bool(n) for n in ctx.needs_input_grad[:4])
-        grads = _stationarity_vjp(x, uv, K, w, R, t, v, geo, curvature, needs)  # type: ignore[arg-type]
-        out: list[torch.Tensor | None] = []
-        for gr in grads:
-            if gr is not None:
-                gr = torch.where(_expand(converged, gr), -gr, torch.zeros_like(gr))
-            out.append(gr)
-        return (*out, None, None, None, None, None)
+            # upstream gradient in the tangent space: dR = [dw]_x R, dt = dw x t + dt
+            #   ->  dL/dw = vee(G_R R^T - R G_R^T) + t x G_t,  dL/dt = G_t
+            g_w = torch.zeros_like(t)
+            if grad_R is not None:
+                M = (grad_R @ R.transpose(-1, -2)).flatten(1)
+                g_w = M[:, [7, 2, 3]] - M[:, [5, 6, 1]]
+            if grad_rvec is not None:
+                g_w = g_w + _log_jacobian_t(rvec, grad_rvec)
+            if grad_t is None:
+                g_xi = torch.cat([g_w, torch.zeros_like(t)], -1)
+            else:
+                g_xi = torch.cat([g_w + torch.linalg.cross(t, grad_t), grad_t], -1)
+            if ctx.hessian == "exact":
+                H = hess_gn + _second_order_terms(K, w, geo)
+            else:
+                H = hess_gn
+            v = -_solve(H, g_xi)  # the minus sign of the implicit function theorem
+        # samples that did not converge get zero gradient: every term of the vjp is a
+        # multiple of v or of the cost's upstream gradient, and the geometry is finite
+        v = torch.where(converged[:, None], v, 0.0)
+        if grad_cost is not None:
+            grad_cost = torch.where(converged, grad_cost, 0.0)
+        grads = _stationarity_vjp(
+            x,
+            uv,
+            K,
+            w,
+            R,
+            t,
+            v,
+            geo,
+            needs,
+            grad_cost,
+            points_first=True,
+        )
+        return (*grads, None, None, None, None, None, None, None)
 
 
 # ------------------------------------------------------------------ public API
@@ -568,9 +859,7 @@ def bpnp(
         raise ValueError(f"hessian: expected one of {_HESSIANS}, got {hessian!r}")
     dims, Kb = check_correspondences(points_3d, points_2d, K, min_points=4, what="PnP")
     B, N = dims["B"], dims["N"]
-    if weights is None:
-        weights = torch.ones(B, N, dtype=points_3d.dtype, device=points_3d.device)
-    else:
+    if weights is not None:
         check_shape(weights, "weights", ("B", "N"), dims)
         check_like(weights, "weights", points_3d, "points_3d")
         if bool((weights < 0).any()):
@@ -579,29 +868,36 @@ def bpnp(
         raise ValueError("max_iters, polish_iters: must be non-negative")
 
     dtype, dev, f64 = points_3d.dtype, points_3d.device, torch.float64
-    x, uv, Kd, w = (a.to(f64) for a in (points_3d, points_2d, Kb, weights))
+    x, uv = (points_3d, points_2d) if dtype == f64 else (points_3d.to(f64), points_2d.to(f64))
+    # a single K stays an expanded view (the solver then builds its constants once)
+    Kd = K.to(f64).expand(B, 3, 3) if K.dim() == 2 else Kb.to(f64)
+    w = None if weights is None else weights.to(f64)  # None: unit weights (no multiplies)
 
     # samples with invalid input are replaced by a well-posed stand-in and flagged
-    valid = (
-        torch.isfinite(x).flatten(1).all(-1)
-        & torch.isfinite(uv).flatten(1).all(-1)
-        & torch.isfinite(Kd).flatten(1).all(-1)
-        & torch.isfinite(w).all(-1)
-        & ((w > 0).sum(-1) >= 4)
-    )
-    all_valid = bool(valid.all())
+    # (0 * a is NaN exactly where a is not finite, and a sum of zeros and NaNs tells which)
+    with torch.no_grad():
+        probe = (x * 0).sum((1, 2)) + (uv * 0).sum((1, 2)) + (Kd * 0).sum((1, 2))
+        if w is not None:
+            probe = probe + (w * 0).sum(-1)
+        valid = torch.isfinite(probe)
+        if w is not None:
+            valid = valid & ((w > 0).sum(-1) >= 4)
+        all_valid = bool(valid.all())
     if not all_valid:
         dx, duv, dK = _dummy_problem(N, f64, dev)
         x = torch.where(valid[:, None, None], x, dx)
         uv = torch.where(valid[:, None, None], uv, duv)
         Kd = torch.where(valid[:, None, None], Kd, dK)
-        w = torch.where(valid[:, None], w, torch.ones_like(w))
-    # points-last layout (B, k, N), contiguous, for the solver
-    xT, uvT = x.transpose(1, 2).contiguous(), uv.transpose(1, 2).contiguous()
-
+        if w is not None:
+            w = torch.where(valid[:, None], w, torch.ones_like(w))
     with torch.no_grad():
+        # points-last layout (B, k, N), contiguous, for the solver
+        xT, uvT = x.detach().transpose(1, 2).contiguous(), uv.detach().transpose(1, 2).contiguous()
         if pose_init is None:
-            R0, t0 = initial_pose(xT.detach(), uvT.detach(), Kd.detach(), w.detach())
+            w_init = None if w is None else w.detach()
+            with torch.inference_mode():  # (faster dispatch; the outputs are cloned out)
+                R0, t0 = initial_pose(xT, uvT, Kd.detach(), w_init)
+            R0, t0 = R0.clone(), t0.clone()
         else:
             R_init, t_init = pose_init
             check_shape(R_init, "pose_init[0]", ("B", 3, 3), dims)
@@ -611,23 +907,19 @@ def bpnp(
             R0 = torch.where(ok[:, None, None], R0, torch.eye(3, dtype=f64, device=dev))
             t0 = torch.where(ok[:, None], t0, torch.zeros_like(t0))
 
-    R, t, converged, _ = _BPnPFunction.apply(
-        xT, uvT, Kd, w, R0, t0, max_iters, polish_iters, hessian
+    # the cost at the solution comes out of the solver, differentiable (envelope theorem)
+    R, t, rvec, cost, converged, _ = _BPnPFunction.apply(
+        x, uv, Kd, w, R0, t0, xT, uvT, max_iters, polish_iters, hessian
     )
     if not all_valid:
         converged = converged & valid
         R = torch.where(valid[:, None, None], R, torch.eye(3, dtype=f64, device=dev))
         t = torch.where(valid[:, None], t, torch.zeros_like(t))
-    # the cost at the solution, differentiable (its pose term vanishes at a stationary point)
-    X = torch.baddbmm(t[:, :, None], R, xT)
-    z = X[:, 2]
-    proj = (Kd[:, :2] @ X) / torch.where(z > 0, z, torch.ones_like(z))[:, None]
-    cost = (w * (proj - uvT).square().sum(1)).sum(-1)
-    cost = torch.where(converged, cost, cost.detach())
-    if not all_valid:
+        rvec = torch.where(valid[:, None], rvec, torch.zeros_like(rvec))
         cost = torch.where(valid, cost, torch.full_like(cost, float("inf")))
-    R, t, cost = R.to(dtype), t.to(dtype), cost.to(dtype)
-    return PnPSolution(R, t, matrix_to_axis_angle(R), cost, converged)
+    if dtype != f64:
+        R, t, rvec, cost = R.to(dtype), t.to(dtype), rvec.to(dtype), cost.to(dtype)
+    return PnPSolution(R, t, rvec, cost, converged)
 
 
 class BPnP(nn.Module):
