@@ -443,13 +443,15 @@ def _stationarity_vjp(
     needs: tuple[bool, bool, bool, bool] = (True, True, True, True),
     cost_grad: torch.Tensor | None = None,
     points_first: bool = False,
+    out: tuple[torch.Tensor, torch.Tensor] | None = None,
 ) -> tuple[torch.Tensor | None, torch.Tensor | None, torch.Tensor | None, torch.Tensor | None]:
     """Closed-form gradient of ``S = sum_b v_b . g_b`` wrt (x, uv_obs, K, w); ``None`` for
     the inputs whose entry in ``needs`` is False (and for ``w`` when it is None: unit
     weights). With ``cost_grad`` (B,) it is the gradient of ``S + sum_b cost_grad_b C_b``
     (``C`` the cost, its partial derivatives at the fixed pose: ``dC/dw = |r|^2``,
     ``dC/du_obs = -2 w r``, ``dC/dX = 2 w c``). With ``points_first`` the gradients wrt x
-    and uv_obs come laid out (B, N, 3) and (B, N, 2).
+    and uv_obs come laid out (B, N, 3) and (B, N, 2); ``out`` (with ``points_first``) gives
+    the (B, N, 3) and (B, N, 2) tensors to write them to (where they are needed).
 
     Per point ``S_i = 2 w_i r_i . q_i`` with ``q = D a``, ``D = d pi / dX`` and
     ``a = v_w x X + v_t``; so ``dS/dw = 2 r . q``, ``dS/du_obs = -2 w q`` and
@@ -470,35 +472,58 @@ def _stationarity_vjp(
     b = torch.baddbmm(v[:, 3:, None], Aw, g.X).mul_(iz[:, None])  # (v_w x X + v_t) / Z
     bz = b[:, 2:]
     d = torch.addcmul(b[:, :2], n[:, :2], bz, value=-1.0)
-    q = g.X.new_empty(B, 2, N)  # D a = K_2 d
-    torch.mul(d[:, 0], fx, out=q[:, 0]).addcmul_(d[:, 1], s)
-    torch.mul(d[:, 1], fy, out=q[:, 1])
     w2: torch.Tensor | float = 2.0 if w is None else (2.0 * w)[:, None]
     gc = None if cost_grad is None else cost_grad[:, None, None]
     grad_x = grad_uv = gK = grad_w = None
+    # with unit weights and no cost gradient, dS/du_obs = -2 q: q is then computed times
+    # alpha = -2 straight into the (B, N, 2) layout of that gradient (no extra pass)
+    direct_uv = points_first and w is None and gc is None and needs[1]
+    alpha = -2.0 if direct_uv else 1.0
+    if direct_uv:
+        q_pf = g.X.new_empty(B, N, 2) if out is None else out[1]
+        q = q_pf.transpose(1, 2)
+    else:
+        q = g.X.new_empty(B, 2, N)  # D a = K_2 d (times alpha)
+    torch.mul(d[:, 0], fx * alpha, out=q[:, 0]).addcmul_(d[:, 1], s * alpha)
+    torch.mul(d[:, 1], fy * alpha, out=q[:, 1])
+    ia = 1.0 / alpha
     if needs[3] and w is not None:
         qw = q if gc is None else torch.addcmul(q, g.r, gc, value=0.5)
         grad_w = 2.0 * (g.r * qw).sum(1)
     if needs[1]:
-        qu = q if gc is None else torch.addcmul(q, g.r, gc)
-        if points_first:  # one strided pass writes the (B, N, 2) layout
-            grad_uv = q.new_empty(B, N, 2)
-            ws = -w2.transpose(1, 2) if isinstance(w2, torch.Tensor) else -w2
-            torch.mul(qu.transpose(1, 2), ws, out=grad_uv)
+        if direct_uv:
+            grad_uv = q_pf
         else:
-            grad_uv = qu * (-w2) if isinstance(w2, torch.Tensor) else -w2 * qu
+            qu = q if gc is None else torch.addcmul(q, g.r, gc)
+            if points_first:  # one strided pass writes the (B, N, 2) layout
+                grad_uv = q.new_empty(B, N, 2) if out is None else out[1]
+                ws = -w2.transpose(1, 2) if isinstance(w2, torch.Tensor) else -w2
+                torch.mul(qu.transpose(1, 2), ws, out=grad_uv)
+            else:
+                grad_uv = qu * (-w2) if isinstance(w2, torch.Tensor) else -w2 * qu
     if needs[0]:
         G = torch.baddbmm(p * bz, Aw, p, beta=-1.0, alpha=-1.0)  # -p b_z - v_w x p
         if gc is not None:
             G.addcmul_(p, gc)
-        G[:, 0].addcmul_(q[:, 0], fx)  # + K_2^T q
-        G[:, 1].addcmul_(q[:, 0], s).addcmul_(q[:, 1], fy)
-        G[:, 2] -= (g.e * q).sum(1) + (p * b).sum(1)
-        scale = iz * 2.0 if w is None else iz * (2.0 * w)
-        G *= scale[:, None]
-        grad_x = G.transpose(1, 2) @ R if points_first else R.transpose(1, 2) @ G
+        G[:, 0].addcmul_(q[:, 0], fx, value=ia)  # + K_2^T q
+        G[:, 1].addcmul_(q[:, 0], s, value=ia).addcmul_(q[:, 1], fy, value=ia)
+        G2 = G[:, 2]  # - e . q - p . b
+        G2.addcmul_(g.e[:, 0], q[:, 0], value=-ia).addcmul_(g.e[:, 1], q[:, 1], value=-ia)
+        G2.addcmul_(p[:, 0], b[:, 0], value=-1.0).addcmul_(p[:, 1], b[:, 1], value=-1.0)
+        G2.addcmul_(p[:, 2], b[:, 2], value=-1.0)
+        if w is None:  # (the factor 2 goes on R)
+            G *= iz[:, None]
+            R = 2.0 * R
+        else:
+            G *= (iz * (2.0 * w))[:, None]
+        if not points_first:
+            grad_x = R.transpose(1, 2) @ G
+        elif out is None:
+            grad_x = G.transpose(1, 2) @ R
+        else:
+            grad_x = torch.bmm(G.transpose(1, 2), R, out=out[0])
     if needs[2]:
-        left = torch.cat([q, g.r], 1)
+        left = torch.cat([q if alpha == 1.0 else q * ia, g.r], 1)
         if isinstance(w2, torch.Tensor):
             left = left * w2
         P = (2.0 if w is None else 1.0) * (left @ torch.cat([n, d], 1).transpose(1, 2))
@@ -546,13 +571,25 @@ def _retract(Rt: torch.Tensor, delta: torch.Tensor) -> torch.Tensor:
     return out
 
 
+def _vee_trace_basis() -> torch.Tensor:
+    """(9, 4): ``R.flatten(1) @ basis = (vee(R - R^T), trace R)`` (one mm, no gathers)."""
+    E = torch.zeros(9, 4, dtype=torch.float64)
+    for k, (i, j) in enumerate([(7, 5), (2, 6), (3, 1)]):
+        E[i, k], E[j, k] = 1.0, -1.0
+    E[[0, 4, 8], 3] = 1.0
+    return E
+
+
+_VEE_TRACE = _vee_trace_basis()
+
+
 def _rotation_log(R: torch.Tensor) -> torch.Tensor:
     """:func:`~diffreg_ops.matrix_to_axis_angle` of (B, 3, 3) rotations, without autograd:
     its general and small-angle regimes in a few ops; the whole batch goes to it where any
     angle exceeds 2 pi / 3 (its near-pi regime)."""
-    Rf = R.flatten(1)
-    v = Rf[:, [7, 2, 3]] - Rf[:, [5, 6, 1]]  # vee(R - R^T)
-    cos = 0.5 * (Rf[:, [0, 4, 8]].sum(-1) - 1.0)
+    vt = R.flatten(1) @ _VEE_TRACE.to(R)
+    v = vt[:, :3]  # vee(R - R^T)
+    cos = 0.5 * (vt[:, 3] - 1.0)
     if bool((cos < -0.5).any()):
         return matrix_to_axis_angle(R)
     sin2 = 0.25 * (v * v).sum(-1)
@@ -642,7 +679,7 @@ def _levenberg_marquardt(
     Rt = torch.cat([R, t[:, :, None]], -1)
     lin = _linearize_rt(prob, Rt)
     lam = torch.full_like(lin.cost, 1e-6)  # damping relative to diag(H); 0 = Gauss-Newton
-    failed = ~torch.isfinite(lin.cost)
+    alive = torch.isfinite(lin.cost)  # not failed
     wsum: torch.Tensor | float = float(x.shape[-1]) if w is None else w.sum(-1)
     atol_polish, atol_stop = 1e-18 * wsum, 1e-24 * wsum
     for _ in range(max_iters + polish_iters):
@@ -650,11 +687,11 @@ def _levenberg_marquardt(
         damp = diag.clamp_min(1e-12 * diag.amax(-1, keepdim=True).clamp_min(1e-300))
         step = _solve(lin.hess + torch.diag_embed(lam[:, None] * damp), -lin.grad)
         # -g.step = g^T (H + lam D)^-1 g: the Newton decrement, up to the (tiny) damping
-        decrement = -(lin.grad * step).sum(-1)
+        decrement = torch.linalg.vecdot(lin.grad, step).neg_()
         # close to the optimum: undamped Gauss-Newton polish (drives the gradient to
         # round-off, which the implicit function theorem needs)
         lam = torch.where(decrement <= 1e-10 * lin.cost + atol_polish, 0.0, lam)
-        active = ~(decrement <= 1e-14 * lin.cost + atol_stop) & ~failed
+        active = ~(decrement <= 1e-14 * lin.cost + atol_stop) & alive
         if not bool(active.any()):
             break
         Rt_new = _retract(Rt, step)
@@ -664,7 +701,7 @@ def _levenberg_marquardt(
         lin = _select(accept, new, lin)
         # samples that are not active keep their state (a sample never depends on others)
         lam = torch.where(accept, lam * 0.1, torch.where(active, (lam * 10).clamp_min(1e-6), lam))
-        failed = failed | (lam > 1e12)
+        alive = alive & (lam <= 1e12)
     return Rt, lin
 
 
@@ -749,46 +786,53 @@ class _BPnPFunction(torch.autograd.Function):
         x, uv, K, w, R, t, rvec, converged, hess_gn = ctx.saved_tensors
         n_x, n_uv, n_K, n_w = (bool(n) for n in ctx.needs_input_grad[:4])
         needs = (n_x, n_uv, n_K, n_w)
-        geo = _geometry(x, uv, K, R, t)
-        if grad_R is None and grad_t is None and grad_rvec is None:
-            v = torch.zeros_like(t).repeat(1, 2)
-        else:
-            # upstream gradient in the tangent space: dR = [dw]_x R, dt = dw x t + dt
-            #   ->  dL/dw = vee(G_R R^T - R G_R^T) + t x G_t,  dL/dt = G_t
-            g_w = torch.zeros_like(t)
-            if grad_R is not None:
-                M = (grad_R @ R.transpose(-1, -2)).flatten(1)
-                g_w = M[:, [7, 2, 3]] - M[:, [5, 6, 1]]
-            if grad_rvec is not None:
-                g_w = g_w + _log_jacobian_t(rvec, grad_rvec)
-            if grad_t is None:
-                g_xi = torch.cat([g_w, torch.zeros_like(t)], -1)
+        # (inference mode: faster dispatch of the ~150 small ops; the gradients wrt the
+        # points are written to tensors made outside it, those wrt K and w cloned out)
+        B, _, N = x.shape
+        out = (x.new_empty(B, N, 3), x.new_empty(B, N, 2))
+        with torch.inference_mode():
+            geo = _geometry(x, uv, K, R, t)
+            if grad_R is None and grad_t is None and grad_rvec is None:
+                v = torch.zeros_like(t).repeat(1, 2)
             else:
-                g_xi = torch.cat([g_w + torch.linalg.cross(t, grad_t), grad_t], -1)
-            if ctx.hessian == "exact":
-                H = hess_gn + _second_order_terms(K, w, geo)
-            else:
-                H = hess_gn
-            v = -_solve(H, g_xi)  # the minus sign of the implicit function theorem
-        # samples that did not converge get zero gradient: every term of the vjp is a
-        # multiple of v or of the cost's upstream gradient, and the geometry is finite
-        v = torch.where(converged[:, None], v, 0.0)
-        if grad_cost is not None:
-            grad_cost = torch.where(converged, grad_cost, 0.0)
-        grads = _stationarity_vjp(
-            x,
-            uv,
-            K,
-            w,
-            R,
-            t,
-            v,
-            geo,
-            needs,
-            grad_cost,
-            points_first=True,
-        )
-        return (*grads, None, None, None, None, None, None, None)
+                # upstream gradient in the tangent space: dR = [dw]_x R, dt = dw x t + dt
+                #   ->  dL/dw = vee(G_R R^T - R G_R^T) + t x G_t,  dL/dt = G_t
+                g_w = torch.zeros_like(t)
+                if grad_R is not None:
+                    M = (grad_R @ R.transpose(-1, -2)).flatten(1)
+                    g_w = M @ _VEE_TRACE[:, :3].to(M)
+                if grad_rvec is not None:
+                    g_w = g_w + _log_jacobian_t(rvec, grad_rvec)
+                if grad_t is None:
+                    g_xi = torch.cat([g_w, torch.zeros_like(t)], -1)
+                else:
+                    g_xi = torch.cat([g_w + torch.linalg.cross(t, grad_t), grad_t], -1)
+                if ctx.hessian == "exact":
+                    H = hess_gn + _second_order_terms(K, w, geo)
+                else:
+                    H = hess_gn
+                v = -_solve(H, g_xi)  # the minus sign of the implicit function theorem
+            # samples that did not converge get zero gradient: every term of the vjp is a
+            # multiple of v or of the cost's upstream gradient, and the geometry is finite
+            v = torch.where(converged[:, None], v, 0.0)
+            if grad_cost is not None:
+                grad_cost = torch.where(converged, grad_cost, 0.0)
+            grads = _stationarity_vjp(
+                x,
+                uv,
+                K,
+                w,
+                R,
+                t,
+                v,
+                geo,
+                needs,
+                grad_cost,
+                points_first=True,
+                out=out,
+            )
+        grads_out = tuple(g if g is None or not g.is_inference() else g.clone() for g in grads)
+        return (*grads_out, None, None, None, None, None, None, None)
 
 
 # ------------------------------------------------------------------ public API
