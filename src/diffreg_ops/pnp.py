@@ -111,14 +111,6 @@ class _Geometry(NamedTuple):
     def ev(self) -> torch.Tensor:
         return self.e[:, 1]
 
-    @property
-    def ru(self) -> torch.Tensor:
-        return self.r[:, 0]
-
-    @property
-    def rv(self) -> torch.Tensor:
-        return self.r[:, 1]
-
 
 def _geometry(
     x: torch.Tensor, uv_obs: torch.Tensor, K: torch.Tensor, R: torch.Tensor, t: torch.Tensor

@@ -17,6 +17,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from .._checks import check_shape
+from ..camera import pixel_rays
 
 __all__ = [
     "ImageEncoder",
@@ -88,12 +89,31 @@ def farthest_point_sampling(points: torch.Tensor, num: int) -> torch.Tensor:
     return idx
 
 
+def _ray_depth(points: torch.Tensor) -> torch.Tensor:
+    """``(..., 3)``: each point's ray ``(x/z, y/z)`` and depth ``z`` (clamped at 1 mm)."""
+    z = points[..., 2:].clamp_min(1e-3)
+    return torch.cat((points[..., :2] / z, z), dim=-1)
+
+
 def _gather(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
     """``x`` (B, N, C) gathered at ``idx`` (B, ...) -> (B, ..., C)."""
     b = x.shape[0]
     flat = idx.reshape(b, -1)
     out = torch.gather(x, 1, flat[..., None].expand(-1, -1, x.shape[-1]))
     return out.reshape(*idx.shape, x.shape[-1])
+
+
+def _image_rays(h: int, w: int, K: torch.Tensor, like: torch.Tensor, cell: int) -> torch.Tensor:
+    """``(B, h/cell, w/cell, 2)`` normalised rays ``K^-1 (u, v, 1)`` of the centres of the
+    ``cell`` x ``cell`` pixel cells (``cell = 1``: of every pixel), skew honoured."""
+    off = (cell - 1) / 2
+    v, u = torch.meshgrid(
+        torch.arange(h // cell, dtype=like.dtype, device=like.device) * cell + off,
+        torch.arange(w // cell, dtype=like.dtype, device=like.device) * cell + off,
+        indexing="ij",
+    )
+    uv = torch.stack((u, v), dim=-1).expand(K.shape[0] if K.dim() == 3 else 1, -1, -1, -1)
+    return pixel_rays(uv, K)[..., :2]
 
 
 class _ResBlock(nn.Module):
@@ -177,14 +197,7 @@ class ImageEncoder(nn.Module):
         if h % self.patch or w % self.patch:
             raise ValueError(f"image: H and W must be multiples of {self.patch}, got {h}x{w}")
         Kb = K.expand(dims["B"], 3, 3) if K.dim() == 2 else K
-        v, u = torch.meshgrid(
-            torch.arange(h, dtype=image.dtype, device=image.device),
-            torch.arange(w, dtype=image.dtype, device=image.device),
-            indexing="ij",
-        )
-        fx, fy = Kb[:, 0, 0, None, None], Kb[:, 1, 1, None, None]
-        cx, cy = Kb[:, 0, 2, None, None], Kb[:, 1, 2, None, None]
-        rays = torch.stack(((u - cx) / fx, (v - cy) / fy), dim=1)
+        rays = _image_rays(h, w, Kb, image, 1).permute(0, 3, 1, 2)
         x = torch.cat(((image - 0.5) * 2.0, rays), dim=1)
         x0 = self.stem(x)
         x1 = self.stage1(x0)
@@ -299,8 +312,7 @@ class PointEncoder(nn.Module):
         centre = points.mean(dim=1, keepdim=True)
         # the point's own ray (x/z, y/z) and depth: clouds come in a camera-like frame, so
         # this is the geometric counterpart of the image encoder's ray channels
-        z = points[..., 2:].clamp_min(1e-3)
-        f = F.relu(self.embed(torch.cat((points - centre, points[..., :2] / z, z), dim=-1)))
+        f = F.relu(self.embed(torch.cat((points - centre, _ray_depth(points)), dim=-1)))
         nb = knn(points, points, self.k)
         f = f + self.fine1(f, points, points, nb)  # residual: keep each point's own feature
         f = f + self.fine2(f, points, points, nb)

@@ -21,6 +21,7 @@ import torch
 import torch.nn.functional as F
 
 from ..camera import transform_points
+from .encoders import _gather
 
 __all__ = [
     "Correspondences",
@@ -278,9 +279,7 @@ def set_features(feats: torch.Tensor, sets: torch.Tensor, centre: bool = True) -
         >>> set_features(torch.randn(2, 10, 4), torch.randint(0, 10, (2, 3, 5))).shape
         torch.Size([2, 3, 5, 4])
     """
-    b, k, s = sets.shape
-    c = feats.shape[-1]
-    x = torch.gather(feats, 1, sets.reshape(b, -1, 1).expand(-1, -1, c)).reshape(b, k, s, c)
+    x = _gather(feats, sets)
     if centre:
         x = x - x.mean(dim=2, keepdim=True)
     return F.normalize(x, dim=-1)

@@ -32,7 +32,7 @@ from ..pnp import bpnp
 from ..ransac import pnp_ransac
 from ..render import render_depth
 from .attention import CoarseAttention
-from .encoders import ImageEncoder, PointEncoder, _gather
+from .encoders import ImageEncoder, PointEncoder, _gather, _image_rays, _ray_depth
 from .matching import (
     Correspondences,
     _fine_grid,
@@ -192,28 +192,6 @@ class Registration(NamedTuple):
     node_idx: torch.Tensor
 
 
-def _patch_rays(size: tuple[int, ...], K: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
-    """``(B, P, 2)`` normalised rays of the image patches' centres (row-major patches)."""
-    p = ImageEncoder.patch
-    h, w = size[0] // p, size[1] // p
-    v, u = torch.meshgrid(
-        torch.arange(h, dtype=like.dtype, device=like.device) * p + (p - 1) / 2,
-        torch.arange(w, dtype=like.dtype, device=like.device) * p + (p - 1) / 2,
-        indexing="ij",
-    )
-    u, v = u.reshape(1, -1), v.reshape(1, -1)
-    return torch.stack(
-        ((u - K[:, 0, 2, None]) / K[:, 0, 0, None], (v - K[:, 1, 2, None]) / K[:, 1, 1, None]),
-        dim=-1,
-    )
-
-
-def _node_geometry(nodes: torch.Tensor) -> torch.Tensor:
-    """``(B, N_c, 3)``: each node's ray ``(x/z, y/z)`` and depth ``z`` in the cloud frame."""
-    z = nodes[..., 2:].clamp_min(1e-3)
-    return torch.cat((nodes[..., :2] / z, z), dim=-1)
-
-
 def _per_sample_mean(values: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
     """Mean over the valid entries of each sample (0 without any), then over samples."""
     v = valid.to(values.dtype)
@@ -289,7 +267,12 @@ class ReferenceModel(nn.Module):
         c2, c3 = img.coarse.flatten(2).transpose(1, 2), pts.coarse
         if self.config.coarse_layers > 0:
             c2, c3 = self.coarse_attention(
-                c2, _patch_rays(image.shape[-2:], K, image), c3, _node_geometry(pts.nodes)
+                c2,
+                _image_rays(image.shape[-2], image.shape[-1], K, image, ImageEncoder.patch).flatten(
+                    1, 2
+                ),
+                c3,
+                _ray_depth(pts.nodes),
             )
         if self.config.centre_features:
             c2, c3 = c2 - c2.mean(1, keepdim=True), c3 - c3.mean(1, keepdim=True)

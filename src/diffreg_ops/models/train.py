@@ -523,12 +523,12 @@ def evaluate(
         b = data.batch(list(range(start, min(start + batch_size, len(data))))).to(
             torch.device(device)
         )
+        groups = model.point_encoder(b.points).groups
+        gt = patch_overlaps(b.points, groups, b.depth, b.K, b.R, b.t)
+        o = torch.minimum(gt.overlap_2d, gt.overlap_3d)
         pairs = None
         if oracle_coarse:
-            groups = model.point_encoder(b.points).groups
-            gt = patch_overlaps(b.points, groups, b.depth, b.K, b.R, b.t)
-            quality = torch.minimum(gt.overlap_2d, gt.overlap_3d).flatten(1)
-            top = quality.topk(min(model.config.test_patches, quality.shape[1]), dim=1).indices
+            top = o.flatten(1).topk(min(model.config.test_patches, o[0].numel()), dim=1).indices
             nc = groups.shape[1]
             pairs = (top // nc, top % nc)
         reg = model.register(
@@ -540,9 +540,6 @@ def evaluate(
         pix_depth = fine_depth[torch.arange(b.image.shape[0])[:, None], v, u]
         ir = inlier_ratio(reg.points_3d, reg.pixels, pix_depth, b.K, b.R, b.t)
         rmse = registration_rmse(b.points, reg.R, reg.t, b.R, b.t)
-        groups = model.point_encoder(b.points).groups
-        gt = patch_overlaps(b.points, groups, b.depth, b.K, b.R, b.t)
-        o = torch.minimum(gt.overlap_2d, gt.overlap_3d)
         ov = o[torch.arange(o.shape[0])[:, None], reg.patch_idx, reg.node_idx]
         pir = patch_inlier_ratio(ov)
         rre = relative_rotation_error(reg.R, b.R)
