@@ -8,6 +8,7 @@ from pathlib import Path
 import pytest
 import torch
 
+from diffreg_ops import ShapeError
 from diffreg_ops.data import SyntheticPairs
 from diffreg_ops.models import (
     CoarseAttention,
@@ -17,6 +18,7 @@ from diffreg_ops.models import (
     farthest_point_sampling,
     knn,
     patch_overlaps,
+    pose_prior_logits,
     set_features,
 )
 from diffreg_ops.models.train import (
@@ -214,6 +216,53 @@ def test_oracle_coarse_uses_the_ground_truth_patch_pairs() -> None:
     oracle = evaluate(model, _data(), batch_size=2, progress=False, oracle_coarse=True).summary()
     assert oracle.patch_inlier_ratio > 0.5
     assert oracle.patch_inlier_ratio > predicted.patch_inlier_ratio
+
+
+def test_pose_prior_logits_is_the_gaussian_ray_distance_under_the_pose() -> None:
+    g = torch.Generator().manual_seed(0)
+    nodes = torch.randn(2, 5, 3, generator=g) * 0.3 + torch.tensor([0.0, 0.0, 2.0])
+    R, t = torch.eye(3).expand(2, 3, 3), torch.tensor([[0.1, 0.0, 0.2], [0.0, -0.1, 0.0]])
+    x = nodes + t[:, None]
+    rays = x[..., :2] / x[..., 2:]  # patches placed exactly on the nodes' rays
+    logits = pose_prior_logits(rays, nodes, R, t, 0.05)
+    assert logits.shape == (2, 5, 5)
+    assert torch.allclose(logits.diagonal(dim1=1, dim2=2), torch.zeros(2, 5), atol=1e-12)
+    d2 = (rays[:, :, None] - rays[:, None]).square().sum(-1)
+    assert torch.allclose(logits, -d2 / (2 * 0.05**2), atol=1e-4)
+    behind = pose_prior_logits(rays, nodes, R, t - torch.tensor([0.0, 0.0, 5.0]), 0.05)
+    assert (behind < -1e3).all()  # nodes behind the camera are ruled out
+    with pytest.raises(ValueError, match="sigma"):
+        pose_prior_logits(rays, nodes, R, t, 0.0)
+    with pytest.raises(ShapeError, match="nodes"):
+        pose_prior_logits(rays, nodes[:1], R, t, 0.05)
+
+
+def test_pose_prior_guides_the_coarse_matching() -> None:
+    torch.manual_seed(0)
+    model = ReferenceModel(ModelConfig(**TINY)).eval()
+    b = _batch()
+    g = torch.Generator().manual_seed(0)
+    plain = model.register(b.image, b.points, b.K, generator=g)
+    off = model.register(b.image, b.points, b.K, generator=g.manual_seed(0), prior_sigma=0.0)
+    assert torch.equal(plain.patch_idx, off.patch_idx) and torch.equal(plain.R, off.R)
+    groups = model.point_encoder(b.points).groups
+    o = patch_overlaps(b.points, groups, b.depth, b.K, b.R, b.t)
+    o = torch.minimum(o.overlap_2d, o.overlap_3d)
+    rows = torch.arange(2)[:, None]
+    # under the true pose, a sharp prior picks pairs that overlap (an untrained model's
+    # features alone are near chance)
+    guided = model.register(b.image, b.points, b.K, pose_prior=(b.R, b.t), prior_sigma=0.01)
+    assert o[rows, guided.patch_idx, guided.node_idx].mean() > 0.2
+    assert (
+        o[rows, guided.patch_idx, guided.node_idx].mean()
+        > 10 * o[rows, plain.patch_idx, plain.node_idx].mean()
+    )
+    with pytest.raises(ValueError, match="pose_prior"):
+        model.register(b.image, b.points, b.K, pose_prior=(b.R, b.t))
+    with pytest.raises(ValueError, match="prior_sigma"):
+        model.register(b.image, b.points, b.K, prior_sigma=-1.0)
+    with pytest.raises(ValueError, match="coarse_prior_sigma"):
+        ModelConfig(coarse_prior_sigma=-0.1)
 
 
 def test_checkpoint_roundtrip_is_weights_only(tmp_path: Path) -> None:

@@ -176,6 +176,7 @@ def _eval(args: argparse.Namespace) -> int:
             use_dct=False if args.no_dct else None,
             progress=not args.no_progress,
             oracle_coarse=args.oracle_coarse,
+            prior_sigma=args.prior_sigma,
         )
     except (FileNotFoundError, ValueError) as exc:
         print(f"diffreg-ops eval: {exc}", file=sys.stderr)
@@ -262,6 +263,12 @@ def build_parser() -> argparse.ArgumentParser:
         "--oracle-coarse",
         action="store_true",
         help="ground-truth patch pairs instead of the predicted ones (diagnostic)",
+    )
+    ev.add_argument(
+        "--prior-sigma",
+        type=float,
+        default=None,
+        help="identity-pose prior on the coarse scores (0: off; default: the config's)",
     )
     ev.add_argument("--no-progress", action="store_true", help="no progress bar")
     ev.set_defaults(func=_eval)

@@ -22,6 +22,7 @@ from .matching import (
     fine_match,
     patch_overlaps,
     patch_pixels,
+    pose_prior_logits,
     set_features,
 )
 from .model import ModelConfig, ModelOutput, ReferenceModel, Registration
@@ -64,6 +65,7 @@ __all__ = [
     "load_pretrained",
     "patch_overlaps",
     "patch_pixels",
+    "pose_prior_logits",
     "save_checkpoint",
     "set_features",
     "train",

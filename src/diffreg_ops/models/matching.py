@@ -20,8 +20,9 @@ from typing import NamedTuple
 import torch
 import torch.nn.functional as F
 
+from .._checks import check_shape
 from ..camera import transform_points
-from .encoders import _gather
+from .encoders import _gather, _ray_depth
 
 __all__ = [
     "Correspondences",
@@ -31,6 +32,7 @@ __all__ = [
     "fine_match",
     "patch_overlaps",
     "patch_pixels",
+    "pose_prior_logits",
     "set_features",
 ]
 
@@ -56,6 +58,53 @@ def dual_softmax(sim: torch.Tensor, temperature: float) -> torch.Tensor:
         raise ValueError(f"temperature: expected > 0, got {temperature}")
     s = sim / temperature
     return s.softmax(dim=-1) * s.softmax(dim=-2)
+
+
+def pose_prior_logits(
+    patch_rays: torch.Tensor,
+    nodes: torch.Tensor,
+    R: torch.Tensor,
+    t: torch.Tensor,
+    sigma: float,
+) -> torch.Tensor:
+    r"""Log-prior of patch pairs under a prior pose: :math:`-\|r_p - r_n\|^2 / (2 \sigma^2)`.
+
+    ``r_p`` is image patch ``p``'s normalised ray :math:`K^{-1} (u, v, 1)` and ``r_n`` the
+    ray :math:`(x/z, y/z)` of node ``n`` moved into the camera by the prior pose
+    ``x = R n + t``. Nodes behind the camera (``z`` clamped at 1 mm) get very low values.
+    Added (times the temperature) to the coarse similarities, it restricts the matching to
+    pairs that the prior pose allows, as guided matching in structure from motion does.
+    It knows nothing of occlusion: of two nodes on one ray, both are allowed.
+
+    Args:
+        patch_rays: :math:`(B, P, 2)` rays of the patch centres.
+        nodes: :math:`(B, N_c, 3)` node positions in the cloud frame.
+        R: :math:`(B, 3, 3)` prior cloud-to-camera rotation.
+        t: :math:`(B, 3)` prior translation.
+        sigma: ``> 0``, in units of ``x/z`` (a pixel is ``1 / f``).
+
+    Returns:
+        :math:`(B, P, N_c)`, ``<= 0``.
+
+    Raises:
+        ShapeError: shapes that do not agree.
+        ValueError: a non-positive ``sigma``.
+
+    Example:
+        >>> rays = torch.tensor([[[0.0, 0.0], [0.5, 0.0]]])
+        >>> nodes = torch.tensor([[[0.0, 0.0, 2.0], [1.0, 0.0, 2.0]]])
+        >>> pose_prior_logits(rays, nodes, torch.eye(3)[None], torch.zeros(1, 3), 0.5).exp()
+        tensor([[[1.0000, 0.6065],
+                 [0.6065, 1.0000]]])
+    """
+    dims = check_shape(patch_rays, "patch_rays", ("B", "P", 2))
+    check_shape(nodes, "nodes", ("B", "Nc", 3), dims)
+    check_shape(R, "R", ("B", 3, 3), dims)
+    check_shape(t, "t", ("B", 3), dims)
+    if not sigma > 0:
+        raise ValueError(f"sigma: expected > 0, got {sigma}")
+    node_rays = _ray_depth(transform_points(nodes, R, t))[..., :2]
+    return torch.cdist(patch_rays, node_rays).square() / (-2.0 * sigma * sigma)
 
 
 class PatchOverlaps(NamedTuple):

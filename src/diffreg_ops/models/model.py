@@ -40,6 +40,7 @@ from .matching import (
     fine_match,
     patch_overlaps,
     patch_pixels,
+    pose_prior_logits,
     set_features,
 )
 from .prior import StandInDepthPrior
@@ -70,6 +71,10 @@ class ModelConfig:
         per_patch: correspondences per patch pair.
         dct_hidden: hidden width of the DCT MLP.
         use_dct: apply DCT offsets at inference.
+        coarse_prior_sigma: inference: ``sigma`` of the pose prior on the coarse scores
+            (:func:`~diffreg_ops.models.pose_prior_logits`, normalised-ray units), under
+            the identity pose unless :meth:`ReferenceModel.register` gets ``pose_prior``;
+            0: no prior.
         hessian: ``"exact"`` or ``"gauss_newton"``, the BPnP backward.
         ransac_threshold: pixels.
         ransac_hypotheses: RANSAC hypotheses at inference.
@@ -107,6 +112,7 @@ class ModelConfig:
     per_patch: int = 4
     dct_hidden: int = 64
     use_dct: bool = True
+    coarse_prior_sigma: float = 0.0
     hessian: str = "exact"
     ransac_threshold: float = 3.0
     ransac_hypotheses: int = 512
@@ -128,6 +134,10 @@ class ModelConfig:
     def __post_init__(self) -> None:
         if self.hessian not in _HESSIANS:
             raise ValueError(f"hessian: expected one of {_HESSIANS}, got {self.hessian!r}")
+        if not self.coarse_prior_sigma >= 0:
+            raise ValueError(
+                f"coarse_prior_sigma: expected >= 0, got {self.coarse_prior_sigma!r}"
+            )
         self.csd_t_range = (float(self.csd_t_range[0]), float(self.csd_t_range[1]))
 
     @classmethod
@@ -265,15 +275,11 @@ class ReferenceModel(nn.Module):
         pts = self.point_encoder(points)
         hf, wf = img.fine.shape[-2:]
         c2, c3 = img.coarse.flatten(2).transpose(1, 2), pts.coarse
+        patch_rays = _image_rays(
+            image.shape[-2], image.shape[-1], K, image, ImageEncoder.patch
+        ).flatten(1, 2)
         if self.config.coarse_layers > 0:
-            c2, c3 = self.coarse_attention(
-                c2,
-                _image_rays(image.shape[-2], image.shape[-1], K, image, ImageEncoder.patch).flatten(
-                    1, 2
-                ),
-                c3,
-                _ray_depth(pts.nodes),
-            )
+            c2, c3 = self.coarse_attention(c2, patch_rays, c3, _ray_depth(pts.nodes))
         if self.config.centre_features:
             c2, c3 = c2 - c2.mean(1, keepdim=True), c3 - c3.mean(1, keepdim=True)
         return {
@@ -284,6 +290,8 @@ class ReferenceModel(nn.Module):
             "fine_raw_2d": img.fine.flatten(2).transpose(1, 2),
             "fine_raw_3d": pts.fine,
             "groups": pts.groups,
+            "nodes": pts.nodes,
+            "patch_rays": patch_rays,
             "hf": hf,
             "wf": wf,
             "grid": _fine_grid(image.shape[-2], image.shape[-1], ImageEncoder.stride, image),
@@ -488,6 +496,8 @@ class ReferenceModel(nn.Module):
         use_dct: bool | None = None,
         generator: torch.Generator | None = None,
         patch_pairs: tuple[torch.Tensor, torch.Tensor] | None = None,
+        pose_prior: tuple[torch.Tensor, torch.Tensor] | None = None,
+        prior_sigma: float | None = None,
     ) -> Registration:
         """Register images to clouds: matching, DCT, PnP-RANSAC with BPnP refinement.
 
@@ -501,16 +511,38 @@ class ReferenceModel(nn.Module):
                 place of the predicted coarse matches (e.g. ground-truth pairs, which
                 evaluates everything after the coarse level on its own). The nodes are
                 those of the point encoder (farthest point sampling, deterministic).
+            pose_prior: ``(R, t)``, :math:`(B, 3, 3)` and :math:`(B, 3)`: a rough
+                cloud-to-camera pose (odometry, a previous frame) that guides the coarse
+                matching (:func:`~diffreg_ops.models.pose_prior_logits`); default: the
+                identity when the prior is on.
+            prior_sigma: the prior's ``sigma`` (override ``config.coarse_prior_sigma``);
+                0 turns it off.
 
         Returns:
             :class:`Registration`.
 
         Raises:
             ShapeError: bad shapes.
+            ValueError: a negative ``prior_sigma``, or ``pose_prior`` with no ``sigma``.
         """
         cfg = self.config
+        sigma = cfg.coarse_prior_sigma if prior_sigma is None else prior_sigma
+        if not sigma >= 0:
+            raise ValueError(f"prior_sigma: expected >= 0, got {sigma!r}")
+        if pose_prior is not None and sigma == 0:
+            raise ValueError(
+                "pose_prior: needs prior_sigma > 0 (config.coarse_prior_sigma is 0)"
+            )
         e = self._encode(image, points, K)
-        scores = dual_softmax(e["c2"] @ e["c3"].transpose(1, 2), cfg.temperature).flatten(1)
+        sim = e["c2"] @ e["c3"].transpose(1, 2)
+        if sigma > 0:
+            b = image.shape[0]
+            if pose_prior is None:
+                eye = torch.eye(3, dtype=sim.dtype, device=sim.device)
+                pose_prior = (eye.expand(b, 3, 3), sim.new_zeros(b, 3))
+            prior = pose_prior_logits(e["patch_rays"], e["nodes"], *pose_prior, sigma)
+            sim = sim + cfg.temperature * prior  # logits sim / T + log-prior
+        scores = dual_softmax(sim, cfg.temperature).flatten(1)
         nc = e["c3"].shape[1]
         if patch_pairs is None:
             top = scores.topk(min(cfg.test_patches, scores.shape[1]), dim=1)

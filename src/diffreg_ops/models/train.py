@@ -491,6 +491,7 @@ def evaluate(
     progress: bool = True,
     device: str | torch.device = "cpu",
     oracle_coarse: bool = False,
+    prior_sigma: float | None = None,
 ) -> RegistrationEvaluator:
     """Register every pair of ``data`` and collect the paper's metrics per scene.
 
@@ -509,6 +510,8 @@ def evaluate(
         oracle_coarse: replace the predicted patch pairs by the ``test_patches`` best
             ground-truth pairs (largest smaller-side overlap): a diagnostic that measures
             everything after the coarse level on its own.
+        prior_sigma: override ``model.config.coarse_prior_sigma`` (the identity-pose
+            prior on the coarse scores; 0: none).
 
     Returns:
         A filled :class:`~diffreg_ops.metrics.RegistrationEvaluator` (``.table()`` prints the
@@ -532,7 +535,13 @@ def evaluate(
             nc = groups.shape[1]
             pairs = (top // nc, top % nc)
         reg = model.register(
-            b.image, b.points, b.K, use_dct=use_dct, generator=gen, patch_pairs=pairs
+            b.image,
+            b.points,
+            b.K,
+            use_dct=use_dct,
+            generator=gen,
+            patch_pairs=pairs,
+            prior_sigma=prior_sigma,
         )
         fine_depth = b.depth[:, 0, ::2, ::2]
         u = (reg.pixels[..., 0] / 2).round().long()
@@ -563,6 +572,7 @@ def evaluate_command(
     progress: bool = True,
     out: Any = None,
     oracle_coarse: bool = False,
+    prior_sigma: float | None = None,
 ) -> int:
     """``diffreg-ops eval``: print the paper's table of a checkpoint on the held-out pairs.
 
@@ -574,6 +584,8 @@ def evaluate_command(
         out: text stream (default stdout).
         oracle_coarse: ground-truth patch pairs instead of the predicted ones (see
             :func:`evaluate`).
+        prior_sigma: the identity-pose prior on the coarse scores; ``None``: the config's
+            ``coarse_prior_sigma`` (an inference switch, as ``use_dct``).
 
     Returns:
         0.
@@ -587,6 +599,8 @@ def evaluate_command(
     model, _ = load_checkpoint(checkpoint)
     if use_dct is None:
         use_dct = model_cfg.use_dct  # the config's inference switch (the no-DCT ablation)
+    if prior_sigma is None:
+        prior_sigma = model_cfg.coarse_prior_sigma
     data = make_dataset(data_cfg, "test")
     t0 = time.perf_counter()
     ev = evaluate(
@@ -597,6 +611,7 @@ def evaluate_command(
         progress=progress,
         device=_device(train_cfg.device),
         oracle_coarse=oracle_coarse,
+        prior_sigma=prior_sigma,
     )
     s = ev.summary()
     print(ev.table(), file=out)
