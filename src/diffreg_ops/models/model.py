@@ -135,9 +135,7 @@ class ModelConfig:
         if self.hessian not in _HESSIANS:
             raise ValueError(f"hessian: expected one of {_HESSIANS}, got {self.hessian!r}")
         if not self.coarse_prior_sigma >= 0:
-            raise ValueError(
-                f"coarse_prior_sigma: expected >= 0, got {self.coarse_prior_sigma!r}"
-            )
+            raise ValueError(f"coarse_prior_sigma: expected >= 0, got {self.coarse_prior_sigma!r}")
         self.csd_t_range = (float(self.csd_t_range[0]), float(self.csd_t_range[1]))
 
     @classmethod
@@ -530,9 +528,7 @@ class ReferenceModel(nn.Module):
         if not sigma >= 0:
             raise ValueError(f"prior_sigma: expected >= 0, got {sigma!r}")
         if pose_prior is not None and sigma == 0:
-            raise ValueError(
-                "pose_prior: needs prior_sigma > 0 (config.coarse_prior_sigma is 0)"
-            )
+            raise ValueError("pose_prior: needs prior_sigma > 0 (config.coarse_prior_sigma is 0)")
         e = self._encode(image, points, K)
         sim = e["c2"] @ e["c3"].transpose(1, 2)
         if sigma > 0:
