@@ -528,11 +528,11 @@ class ReferenceModel(nn.Module):
         if not sigma >= 0:
             raise ValueError(f"prior_sigma: expected >= 0, got {sigma!r}")
         if pose_prior is not None and sigma == 0:
-            raise ValueError("pose_prior: needs prior_sigma > 0 (config.coarse_prior_sigma is 0)")
+            raise ValueError("pose_prior: needs a prior sigma > 0 (prior_sigma or the config's)")
+        b = image.shape[0]
         e = self._encode(image, points, K)
         sim = e["c2"] @ e["c3"].transpose(1, 2)
         if sigma > 0:
-            b = image.shape[0]
             if pose_prior is None:
                 eye = torch.eye(3, dtype=sim.dtype, device=sim.device)
                 pose_prior = (eye.expand(b, 3, 3), sim.new_zeros(b, 3))
@@ -550,7 +550,6 @@ class ReferenceModel(nn.Module):
         x, offsets = self._offsets(e, corr, points, K)
         if cfg.use_dct if use_dct is None else use_dct:
             x = x + offsets
-        b = image.shape[0]
         sol = pnp_ransac(
             x,
             corr.pixels.expand(b, -1, -1),
