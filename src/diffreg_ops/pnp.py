@@ -542,9 +542,9 @@ def _hat_basis() -> torch.Tensor:
 _HAT = _hat_basis()
 
 
-def _retract(Rt: torch.Tensor, delta: torch.Tensor) -> torch.Tensor:
-    """``R <- Exp(dw) R, t <- Exp(dw) t + dt`` on ``[R | t]`` (B, 3, 4), for the solver's
-    (detached) steps.
+def _retract(Rt: torch.Tensor, delta: torch.Tensor, sign: float = 1.0) -> torch.Tensor:
+    """``R <- Exp(dw) R, t <- Exp(dw) t + dt`` on ``[R | t]`` (B, 3, 4) for the step
+    ``(dw, dt) = sign * delta``, for the solver's (detached) steps.
 
     Rodrigues with ``sin(th)/th = sinc(th/pi)`` and ``(1 - cos th)/th^2 =
     sinc(th/(2 pi))^2 / 2``, exact down to ``th = 0``; a few fused ops, as this runs in
@@ -553,13 +553,13 @@ def _retract(Rt: torch.Tensor, delta: torch.Tensor) -> torch.Tensor:
     """
     dw = delta[:, :3]
     theta = dw.norm(dim=-1)[:, None, None]
-    W = _hat(dw)
+    W = _hat(dw)  # (the sign goes on the odd term: hat(sign dw) = sign hat(dw))
     a = torch.sinc(theta * (1 / math.pi))
     b = 0.5 * torch.sinc(theta * (0.5 / math.pi)).square()
-    dR = torch.baddbmm(a * W, b * W, W)
+    dR = torch.baddbmm(a * W, b * W, W, alpha=1.0, beta=sign)
     dR.diagonal(dim1=-2, dim2=-1).add_(1.0)
     out = dR @ Rt
-    out[:, :, 3] += delta[:, 3:]
+    out[:, :, 3].add_(delta[:, 3:], alpha=sign)
     return out
 
 
@@ -632,7 +632,11 @@ def _newton_decrement(lin: _Linearization) -> torch.Tensor:
 
 
 def _is_stationary(
-    lin: _Linearization, w: torch.Tensor | int, rtol: float = 1e-14, atol: float = 1e-24
+    lin: _Linearization,
+    w: torch.Tensor | int,
+    rtol: float = 1e-14,
+    atol: float = 1e-24,
+    decrement: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """The cost decrease a Newton step still promises is at round-off level.
 
@@ -640,9 +644,11 @@ def _is_stationary(
     stationary point it is ~eps^2 * cost; the default tolerances (relative 1e-14, and 1e-24
     px^2 per unit weight for noise-free problems) are what the polish aims at, so that the
     implicit function theorem holds to working precision. ``converged`` uses looser ones.
+    ``decrement``: the (undamped) decrement at ``lin`` when the caller has it.
     """
     wsum = w if isinstance(w, int) else w.sum(-1)  # an int: that many unit weights
-    return _newton_decrement(lin) <= rtol * lin.cost + atol * wsum
+    dec = _newton_decrement(lin) if decrement is None else decrement.abs()
+    return dec <= rtol * lin.cost + atol * wsum
 
 
 def _select(mask: torch.Tensor, new: _Linearization, old: _Linearization) -> _Linearization:
@@ -663,8 +669,13 @@ def _levenberg_marquardt(
     t: torch.Tensor,
     max_iters: int,
     polish_iters: int,
-) -> tuple[torch.Tensor, _Linearization]:
-    """The solver; returns the pose as [R | t] (B, 3, 4) and its linearisation."""
+) -> tuple[torch.Tensor, _Linearization, torch.Tensor | None]:
+    """The solver; returns the pose as [R | t] (B, 3, 4), its linearisation, and the
+    undamped Newton decrement there (B,) when the loop ended with every sample polished
+    (else None: the caller computes it).
+
+    Every line below is a batched op on tiny tensors, so the loop is written for few ops:
+    they, not the arithmetic, are the cost at moderate N."""
     prob = _prepare(x, uv, K, w)
     # the pose is carried as one (B, 3, 4) [R | t] and the linearisation as one packed
     # (B, 43) tensor, so that the per-sample accept/reject is two `where`s
@@ -673,28 +684,39 @@ def _levenberg_marquardt(
     lam = torch.full_like(lin.cost, 1e-6)  # damping relative to diag(H); 0 = Gauss-Newton
     alive = torch.isfinite(lin.cost)  # not failed
     wsum: torch.Tensor | float = float(x.shape[-1]) if w is None else w.sum(-1)
-    atol_polish, atol_stop = 1e-18 * wsum, 1e-24 * wsum
+    # the decrement thresholds (B, 2) are rtol * cost + atol: below the first, undamped
+    # Gauss-Newton polish (drives the gradient to round-off, which the implicit function
+    # theorem needs); below the second, the sample is done
+    rtol = Rt.new_tensor([1e-10, 1e-14])
+    atol = torch.stack(
+        torch.broadcast_tensors(1e-18 * torch.as_tensor(wsum), 1e-24 * torch.as_tensor(wsum)), -1
+    ).to(Rt)
+    eye = torch.eye(6, dtype=Rt.dtype, device=Rt.device)
     for _ in range(max_iters + polish_iters):
-        diag = torch.diagonal(lin.hess, dim1=-2, dim2=-1)
-        damp = diag.clamp_min(1e-12 * diag.amax(-1, keepdim=True).clamp_min(1e-300))
-        step = _solve(lin.hess + torch.diag_embed(lam[:, None] * damp), -lin.grad)
-        # -g.step = g^T (H + lam D)^-1 g: the Newton decrement, up to the (tiny) damping
-        decrement = torch.linalg.vecdot(lin.grad, step).neg_()
-        # close to the optimum: undamped Gauss-Newton polish (drives the gradient to
-        # round-off, which the implicit function theorem needs)
-        lam = torch.where(decrement <= 1e-10 * lin.cost + atol_polish, 0.0, lam)
-        active = ~(decrement <= 1e-14 * lin.cost + atol_stop) & alive
+        hess, grad, cost = lin.hess, lin.grad, lin.cost
+        diag = torch.diagonal(hess, dim1=-2, dim2=-1)
+        damp = diag.clamp_min(1e-12 * diag.amax(-1, keepdim=True)).mul_(lam[:, None])
+        # (H + lam D) s = g: the step is -s; a singular system gives inf/NaN, zeroed
+        sol = torch.linalg.solve_ex(torch.addcmul(hess, eye, damp[:, :, None]), grad[..., None])[0]
+        sol = sol[..., 0].nan_to_num_(0.0, 0.0, 0.0)
+        # g^T (H + lam D)^-1 g: the Newton decrement, up to the (tiny) damping
+        decrement = torch.linalg.vecdot(grad, sol)
+        # above the thresholds (False for NaN: such a sample stops)
+        above = decrement[:, None] > torch.addcmul(atol, cost[:, None], rtol)
+        lam_used = lam
+        lam = lam * above[:, 0]
+        active = above[:, 1] & alive
         if not bool(active.any()):
-            break
-        Rt_new = _retract(Rt, step)
+            return Rt, lin, decrement if not bool(lam_used.any()) else None
+        Rt_new = _retract(Rt, sol, -1.0)
         new = _linearize_rt(prob, Rt_new)
-        accept = active & new.front & (new.cost <= lin.cost * (1 + 1e-12) + 1e-30)  # NaN: no
+        accept = (new.cost <= cost * (1 + 1e-12)) & new.front & active  # NaN: no
         Rt = torch.where(accept[:, None, None], Rt_new, Rt)
         lin = _select(accept, new, lin)
         # samples that are not active keep their state (a sample never depends on others)
         lam = torch.where(accept, lam * 0.1, torch.where(active, (lam * 10).clamp_min(1e-6), lam))
         alive = alive & (lam <= 1e12)
-    return Rt, lin
+    return Rt, lin, None
 
 
 def _expand(mask: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
@@ -741,9 +763,11 @@ class _BPnPFunction(torch.autograd.Function):
         # (inference mode: the solver's hundreds of small ops dispatch faster; its outputs
         # are cloned out of it, so that autograd may save them)
         with torch.inference_mode():
-            Rt, lin = _levenberg_marquardt(xT, uvT, K, w, R0, t0, max_iters, polish_iters)
+            Rt, lin, decrement = _levenberg_marquardt(
+                xT, uvT, K, w, R0, t0, max_iters, polish_iters
+            )
             n_or_w = xT.shape[-1] if w is None else w
-            stationary = _is_stationary(lin, n_or_w, rtol=1e-8, atol=1e-16)
+            stationary = _is_stationary(lin, n_or_w, rtol=1e-8, atol=1e-16, decrement=decrement)
             # NaN/inf anywhere in R, t or the cost
             finite = torch.isfinite(Rt.sum((1, 2)) * 0 + lin.cost)
             well_posed = _well_conditioned(lin.hess)
