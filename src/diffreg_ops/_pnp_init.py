@@ -31,13 +31,10 @@ def nearest_rotation(M: torch.Tensor, iters: int = 8) -> torch.Tensor:
     ``M = [a b c]``): a few elementwise ops on (B, 3, 3), several times faster than a
     batched SVD for the thousands of tiny matrices RANSAC makes. Converges quadratically;
     8 iterations reach round-off for any condition number below ~1e6. Small batches use
-    one SVD instead (fewer kernel launches).
+    one batched 4x4 ``eigh`` instead (fewer kernel launches, see :func:`_horn_rotation`).
     """
     if M.shape[0] <= 256:
-        U, _, Vh = torch.linalg.svd(M)
-        D = torch.ones_like(M[..., 0])
-        D[..., 2] = _det3(U @ Vh)
-        return (U * D[..., None, :]) @ Vh
+        return _horn_rotation(M)
     for _ in range(iters):
         a, b, c = M[..., 0], M[..., 1], M[..., 2]
         cof = torch.stack(
@@ -48,6 +45,42 @@ def nearest_rotation(M: torch.Tensor, iters: int = 8) -> torch.Tensor:
         g = det.abs().pow(-1.0 / 3.0)[..., None, None]
         M = 0.5 * (g * M + cof / (det[..., None, None] * g))
     return M
+
+
+def _quaternion_basis() -> torch.Tensor:
+    """(9, 16) ``C`` with ``R(q).flatten() = (q q^T).flatten() @ C.T`` for a unit quaternion
+    ``q = (w, x, y, z)``; so ``tr(R(q)^T M) = q^T N q`` with ``N.flatten() = M.flatten() @ C``."""
+    W, X, Y, Z = 0, 1, 2, 3
+    terms = {
+        0: [(W, W, 1), (X, X, 1), (Y, Y, -1), (Z, Z, -1)],
+        1: [(X, Y, 2), (W, Z, -2)],
+        2: [(X, Z, 2), (W, Y, 2)],
+        3: [(X, Y, 2), (W, Z, 2)],
+        4: [(W, W, 1), (X, X, -1), (Y, Y, 1), (Z, Z, -1)],
+        5: [(Y, Z, 2), (W, X, -2)],
+        6: [(X, Z, 2), (W, Y, -2)],
+        7: [(Y, Z, 2), (W, X, 2)],
+        8: [(W, W, 1), (X, X, -1), (Y, Y, -1), (Z, Z, 1)],
+    }
+    C = torch.zeros(9, 4, 4, dtype=torch.float64)
+    for entry, products in terms.items():
+        for k, m, v in products:  # symmetrised
+            C[entry, k, m] += 0.5 * v
+            C[entry, m, k] += 0.5 * v
+    return C.reshape(9, 16)
+
+
+_QUATERNION = _quaternion_basis()
+
+
+def _horn_rotation(M: torch.Tensor) -> torch.Tensor:
+    """The rotation maximising ``tr(R^T M)`` for (B, 3, 3) ``M`` (any sign of ``det M``):
+    the quaternion of the largest eigenvalue of the symmetric 4x4 ``N`` with
+    ``tr(R(q)^T M) = q^T N q`` (Horn, 1987). For ``det M > 0`` this is the polar factor."""
+    C = _QUATERNION.to(M)
+    N = (M.reshape(-1, 9) @ C).view(-1, 4, 4)
+    q = torch.linalg.eigh(N)[1][..., 3]  # eigenvalues ascending
+    return ((q[:, :, None] * q[:, None, :]).view(-1, 16) @ C.T).view(-1, 3, 3)
 
 
 def _det3(M: torch.Tensor) -> torch.Tensor:

@@ -584,14 +584,9 @@ def _rotation_log(R: torch.Tensor) -> torch.Tensor:
     cos = 0.5 * (vt[:, 3] - 1.0)
     if bool((cos < -0.5).any()):
         return matrix_to_axis_angle(R)
-    sin2 = 0.25 * (v * v).sum(-1)
-    sin = sin2.sqrt()
-    small = (sin2 < 1e-8) & (cos > 0)
-    factor = torch.where(
-        small,
-        1.0 + sin2 / 6.0 + 0.075 * sin2 * sin2,
-        torch.atan2(sin, cos) / torch.where(small, 1.0, sin),
-    )
+    # angle / sin(angle), with atan2 accurate down to the smallest angles; 1 at angle 0
+    sin = 0.5 * torch.linalg.vector_norm(v, dim=-1)
+    factor = torch.where(sin > 0, torch.atan2(sin, cos) / sin, 1.0)
     return (0.5 * factor)[:, None] * v
 
 
@@ -623,8 +618,10 @@ def _well_conditioned(H: torch.Tensor, tol: float = 1e-10) -> torch.Tensor:
     d = torch.diagonal(H, dim1=-2, dim2=-1).clamp_min(torch.finfo(H.dtype).tiny).rsqrt()
     Hs = H * (d[:, :, None] * d[:, None, :])
     Hs.diagonal(dim1=-2, dim2=-1).sub_(tol)
-    # (a NaN or inf entry fails the factorisation: LAPACK's potrf stops at a NaN pivot)
-    return (torch.linalg.cholesky_ex(Hs)[1] == 0) & (Hs.sum((1, 2)) * 0 == 0)
+    # (a NaN or inf entry fails the factorisation: H is symmetric, so the entry is also
+    # in the lower triangle, every entry of which enters a pivot, and LAPACK's potrf stops
+    # at a NaN pivot)
+    return torch.linalg.cholesky_ex(Hs)[1] == 0
 
 
 def _newton_decrement(lin: _Linearization) -> torch.Tensor:
@@ -671,7 +668,7 @@ def _levenberg_marquardt(
     polish_iters: int,
 ) -> tuple[torch.Tensor, _Linearization, torch.Tensor | None]:
     """The solver; returns the pose as [R | t] (B, 3, 4), its linearisation, and the
-    undamped Newton decrement there (B,) when the loop ended with every sample polished
+    Newton decrement there (B,) when the loop stopped with every sample's damping tiny
     (else None: the caller computes it).
 
     Every line below is a batched op on tiny tensors, so the loop is written for few ops:
@@ -707,7 +704,11 @@ def _levenberg_marquardt(
         lam = lam * above[:, 0]
         active = above[:, 1] & alive
         if not bool(active.any()):
-            return Rt, lin, decrement if not bool(lam_used.any()) else None
+            # the damped decrement stands for the undamped one where the damping is
+            # tiny: with Jacobi-scaled eigenvalues above 1e-10 (`converged` requires
+            # that), lam <= 1e-6 inflates it by at most 1e4, which the looser
+            # stationarity test of `converged` absorbs
+            return Rt, lin, None if bool((lam_used > 1e-6).any()) else decrement
         Rt_new = _retract(Rt, sol, -1.0)
         new = _linearize_rt(prob, Rt_new)
         accept = (new.cost <= cost * (1 + 1e-12)) & new.front & active  # NaN: no
@@ -933,12 +934,13 @@ def bpnp(
     Kd = K.to(f64).expand(B, 3, 3) if K.dim() == 2 else Kb.to(f64)
     w = None if weights is None else weights.to(f64)  # None: unit weights (no multiplies)
 
-    # samples with invalid input are replaced by a well-posed stand-in and flagged
-    # (0 * a is NaN exactly where a is not finite, and a sum of zeros and NaNs tells which)
+    # samples with invalid input are replaced by a well-posed stand-in and flagged: a sum
+    # is non-finite where an input is (or where the sum overflows, at |values| ~ 1e308,
+    # which is flagged too), one pass over each input
     with torch.no_grad():
-        probe = (x * 0).sum((1, 2)) + (uv * 0).sum((1, 2)) + (Kd * 0).sum((1, 2))
+        probe = x.sum((1, 2)) + uv.sum((1, 2)) + Kd.sum((1, 2))
         if w is not None:
-            probe = probe + (w * 0).sum(-1)
+            probe = probe + w.sum(-1)
         valid = torch.isfinite(probe)
         if w is not None:
             valid = valid & ((w > 0).sum(-1) >= 4)
