@@ -19,7 +19,13 @@ from __future__ import annotations
 
 import torch
 
-__all__ = ["initial_pose", "nearest_rotation", "reprojection_cost"]
+__all__ = ["initial_pose", "is_finite", "nearest_rotation", "reprojection_cost"]
+
+
+def is_finite(a: torch.Tensor) -> torch.Tensor:
+    """``torch.isfinite`` in two ops instead of four (``a - a`` is 0 exactly where ``a`` is
+    finite, NaN for NaN and inf); for the solver's many small per-sample checks."""
+    return (a - a) == 0
 
 
 def nearest_rotation(M: torch.Tensor, iters: int = 8) -> torch.Tensor:
@@ -205,7 +211,7 @@ def _dlt(
         # (times the unknown scale), never 0 for a scene in front of the camera
         sol, info = torch.linalg.solve_ex(A[:, :11, :11], -A[:, :11, 11:])
         P = torch.cat([sol[..., 0], torch.ones_like(sol[:, :1, 0])], -1).reshape(-1, 3, 4)
-        ok = (info == 0) & torch.isfinite(sol.sum((1, 2)))
+        ok = (info == 0) & is_finite(sol.sum((1, 2)))
         if not bool(ok.all()):  # singular (degenerate) samples: the eigenvector instead
             P = torch.where(ok[:, None, None], P, _smallest_eigenvector(A).reshape(-1, 3, 4))
     det = _det3(P[..., :3])
@@ -297,7 +303,7 @@ def initial_pose(
         candidates.append(_homography(x, m, w, fast))
     if len(candidates) == 1:  # nothing to choose from
         R, t = candidates[0]
-        finite = torch.isfinite(R.flatten(-2).sum(-1) + t.sum(-1))
+        finite = is_finite(R.flatten(-2).sum(-1) + t.sum(-1))
         return (
             torch.where(finite[:, None, None], R, eye),
             torch.where(finite[:, None], t, torch.zeros_like(t)),

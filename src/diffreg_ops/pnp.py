@@ -27,7 +27,7 @@ from torch import nn
 from torch.autograd.function import once_differentiable
 
 from ._checks import ShapeError, check_float, check_intrinsics, check_like, check_shape
-from ._pnp_init import initial_pose
+from ._pnp_init import initial_pose, is_finite
 from .camera import matrix_to_axis_angle
 
 __all__ = ["BPnP", "PnPSolution", "bpnp"]
@@ -679,7 +679,7 @@ def _levenberg_marquardt(
     Rt = torch.cat([R, t[:, :, None]], -1)
     lin = _linearize_rt(prob, Rt)
     lam = torch.full_like(lin.cost, 1e-6)  # damping relative to diag(H); 0 = Gauss-Newton
-    alive = torch.isfinite(lin.cost)  # not failed
+    alive = is_finite(lin.cost)  # not failed
     wsum: torch.Tensor | float = float(x.shape[-1]) if w is None else w.sum(-1)
     # the decrement thresholds (B, 2) are rtol * cost + atol: below the first, undamped
     # Gauss-Newton polish (drives the gradient to round-off, which the implicit function
@@ -770,7 +770,7 @@ class _BPnPFunction(torch.autograd.Function):
             n_or_w = xT.shape[-1] if w is None else w
             stationary = _is_stationary(lin, n_or_w, rtol=1e-8, atol=1e-16, decrement=decrement)
             # NaN/inf anywhere in R, t or the cost
-            finite = torch.isfinite(Rt.sum((1, 2)) * 0 + lin.cost)
+            finite = is_finite(Rt.sum((1, 2)) + lin.cost)
             well_posed = _well_conditioned(lin.hess)
             converged = finite & lin.front & stationary & well_posed
             eye = torch.eye(3, 4, dtype=Rt.dtype, device=Rt.device)  # [I | 0]
@@ -941,7 +941,7 @@ def bpnp(
         probe = x.sum((1, 2)) + uv.sum((1, 2)) + Kd.sum((1, 2))
         if w is not None:
             probe = probe + w.sum(-1)
-        valid = torch.isfinite(probe)
+        valid = is_finite(probe)
         if w is not None:
             valid = valid & ((w > 0).sum(-1) >= 4)
         all_valid = bool(valid.all())
