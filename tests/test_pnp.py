@@ -11,6 +11,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import diffreg_ops as dro
+from diffreg_ops._pnp_init import _horn_rotation, is_finite, nearest_rotation
 from diffreg_ops.pnp import (
     _linearize,
     _rotation_log,
@@ -121,6 +122,43 @@ def test_rotation_log_matches_matrix_to_axis_angle() -> None:
     for angle in (0.0, 1e-9, 1e-5, 0.3, 2.0, 2.5, math.pi - 1e-6, math.pi):
         R = dro.axis_angle_to_matrix(angle * axis)
         torch.testing.assert_close(_rotation_log(R), dro.matrix_to_axis_angle(R))
+
+
+def _procrustes_rotation(M: torch.Tensor) -> torch.Tensor:
+    """Reference: the rotation maximising tr(R^T M), by SVD with the determinant fix."""
+    U, _, Vh = torch.linalg.svd(M)
+    D = torch.ones_like(M[..., 0])
+    D[..., 2] = torch.linalg.det(U @ Vh)
+    return (U * D[..., None, :]) @ Vh
+
+
+@pytest.mark.parametrize("B", [16, 300])  # Horn's eigh path and the Newton path
+def test_nearest_rotation_is_the_procrustes_rotation(B: int) -> None:
+    g = torch.Generator().manual_seed(5)
+    M = torch.randn(B, 3, 3, dtype=F64, generator=g)
+    M = M * torch.linalg.det(M).sign()[:, None, None]  # det > 0 (the Newton path's domain)
+    near = 2.5 * dro.axis_angle_to_matrix(torch.randn(B, 3, dtype=F64, generator=g))
+    near = near + 1e-3 * torch.randn(B, 3, 3, dtype=F64, generator=g)  # a DLT's M
+    for A in (M, near):
+        R = nearest_rotation(A)
+        torch.testing.assert_close(R, _procrustes_rotation(A), rtol=0, atol=1e-10)
+        torch.testing.assert_close(R @ R.mT, torch.eye(3, dtype=F64).expand_as(R))
+        assert torch.linalg.det(R).sub(1).abs().max() < 1e-12
+
+
+def test_horn_rotation_handles_negative_determinants() -> None:
+    g = torch.Generator().manual_seed(6)
+    M = torch.randn(64, 3, 3, dtype=F64, generator=g)
+    M = M * -torch.linalg.det(M).sign()[:, None, None]  # det < 0
+    R = _horn_rotation(M)
+    torch.testing.assert_close(R, _procrustes_rotation(M), rtol=0, atol=1e-10)
+    assert torch.linalg.det(R).sub(1).abs().max() < 1e-12
+
+
+def test_is_finite_matches_isfinite() -> None:
+    a = torch.tensor([0.0, -1.5, 1e308, -1e308, 5e-324, math.inf, -math.inf, math.nan], dtype=F64)
+    assert torch.equal(is_finite(a), torch.isfinite(a))
+    assert torch.equal(is_finite(a.float()), torch.isfinite(a.float()))
 
 
 def test_well_conditioned_is_the_scaled_eigenvalue_test() -> None:

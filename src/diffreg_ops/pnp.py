@@ -657,6 +657,11 @@ def _select(mask: torch.Tensor, new: _Linearization, old: _Linearization) -> _Li
     return _unpack(packed, torch.where(mask, new.front, old.front))
 
 
+# the solver's relative decrement tolerances: undamped polish below the first, stop below
+# the second (see _levenberg_marquardt)
+_POLISH_RTOL, _STOP_RTOL = 1e-10, 1e-14
+
+
 def _levenberg_marquardt(
     x: torch.Tensor,
     uv: torch.Tensor,
@@ -684,7 +689,7 @@ def _levenberg_marquardt(
     # the decrement thresholds (B, 2) are rtol * cost + atol: below the first, undamped
     # Gauss-Newton polish (drives the gradient to round-off, which the implicit function
     # theorem needs); below the second, the sample is done
-    rtol = Rt.new_tensor([1e-10, 1e-14])
+    rtol = Rt.new_tensor([_POLISH_RTOL, _STOP_RTOL])
     atol = torch.stack(
         torch.broadcast_tensors(1e-18 * torch.as_tensor(wsum), 1e-24 * torch.as_tensor(wsum)), -1
     ).to(Rt)
