@@ -213,8 +213,10 @@ class _Problem(NamedTuple):
 
 
 def _moment_map_basis() -> torch.Tensor:
-    """(10, 121 * 43): the map of :func:`_moment_map` as a linear function of the
-    monomials ``(fx^2, fy^2, s^2, fx fy, fx s, fy s, fx, fy, s, 1)`` of the intrinsics."""
+    """(16, 121 * 43): the map of :func:`_moment_map` as a linear function of the outer
+    product ``k k^T`` (flattened) of ``k = (fx, fy, s, 1)``: its entries are the monomials
+    ``(fx^2, fy^2, s^2, fx fy, fx s, fy s, fx, fy, s, 1)`` of the intrinsics (each used once,
+    from the upper triangle)."""
     E = _BASIS.reshape(3, 2, 6, 9)  # (param, u/v, i, k): C_c = sum_p param_p E[p, c]
     M = torch.zeros(10, 11, 11, 43, dtype=torch.float64)
     # hess_ij = 2 sum_kl (Cu_ik Cu_jl + Cv_ik Cv_jl) Phi_kl, quadratic in the params
@@ -227,7 +229,12 @@ def _moment_map_basis() -> torch.Tensor:
         M[6 + p, :9, 10, 36:42] = 2.0 * E[p, 1].T
     M[9, 9, 9, 42] = 1.0  # cost
     M[9, 10, 10, 42] = 1.0
-    return M.reshape(10, -1)
+    # monomial m is the entry (i, j) of k k^T
+    upper = [(0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2), (0, 3), (1, 3), (2, 3), (3, 3)]
+    out = torch.zeros(4, 4, 11 * 11 * 43, dtype=torch.float64)
+    for m, (i, j) in enumerate(upper):
+        out[i, j] = M[m].reshape(-1)
+    return out.reshape(16, -1)
 
 
 _MOMENT_MAP = _moment_map_basis()
@@ -235,11 +242,8 @@ _MOMENT_MAP = _moment_map_basis()
 
 def _moment_map(K: torch.Tensor) -> torch.Tensor:
     """(B, 121, 43): ``G.flatten(1) @ map = (hess.flatten(1), grad, cost)``."""
-    fx, fy, s = K[:, 0, 0], K[:, 1, 1], K[:, 0, 1]
-    mono = torch.stack(
-        [fx * fx, fy * fy, s * s, fx * fy, fx * s, fy * s, fx, fy, s, torch.ones_like(fx)], -1
-    )
-    return (mono @ _MOMENT_MAP.to(K)).view(-1, 121, 43)
+    k = torch.stack([K[:, 0, 0], K[:, 1, 1], K[:, 0, 1], torch.ones_like(K[:, 0, 0])], -1)
+    return ((k[:, :, None] * k[:, None, :]).view(-1, 16) @ _MOMENT_MAP.to(K)).view(-1, 121, 43)
 
 
 def _prepare(
@@ -554,9 +558,10 @@ def _retract(Rt: torch.Tensor, delta: torch.Tensor, sign: float = 1.0) -> torch.
     dw = delta[:, :3]
     theta = dw.norm(dim=-1)[:, None, None]
     W = _hat(dw)  # (the sign goes on the odd term: hat(sign dw) = sign hat(dw))
-    a = torch.sinc(theta * (1 / math.pi))
-    b = 0.5 * torch.sinc(theta * (0.5 / math.pi)).square()
-    dR = torch.baddbmm(a * W, b * W, W, alpha=1.0, beta=sign)
+    # a = sinc(th / pi) and sqrt(2 b) = sinc(th / (2 pi)) in one op
+    ab = torch.sinc(theta * theta.new_tensor([1 / math.pi, 0.5 / math.pi]))
+    a, b2 = ab[..., :1], ab[..., 1:]
+    dR = torch.baddbmm(a * W, b2.square() * W, W, alpha=0.5, beta=sign)
     dR.diagonal(dim1=-2, dim2=-1).add_(1.0)
     out = dR @ Rt
     out[:, :, 3].add_(delta[:, 3:], alpha=sign)
