@@ -695,9 +695,11 @@ def _levenberg_marquardt(
     # Gauss-Newton polish (drives the gradient to round-off, which the implicit function
     # theorem needs); below the second, the sample is done
     rtol = Rt.new_tensor([_POLISH_RTOL, _STOP_RTOL])
-    atol = torch.stack(
-        torch.broadcast_tensors(1e-18 * torch.as_tensor(wsum), 1e-24 * torch.as_tensor(wsum)), -1
-    ).to(Rt)
+    atol = (
+        Rt.new_tensor([1e-18 * wsum, 1e-24 * wsum])
+        if isinstance(wsum, float)
+        else wsum[:, None] * Rt.new_tensor([1e-18, 1e-24])
+    )
     eye = torch.eye(6, dtype=Rt.dtype, device=Rt.device)
     for _ in range(max_iters + polish_iters):
         hess, grad, cost = lin.hess, lin.grad, lin.cost
