@@ -11,8 +11,10 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import diffreg_ops as dro
-from diffreg_ops._pnp_init import _horn_rotation, is_finite, nearest_rotation
+from diffreg_ops._pnp_init import _horn_rotation, initial_pose, is_finite, nearest_rotation
 from diffreg_ops.pnp import (
+    _is_stationary,
+    _levenberg_marquardt,
     _linearize,
     _rotation_log,
     _stationarity_vjp,
@@ -159,6 +161,20 @@ def test_is_finite_matches_isfinite() -> None:
     a = torch.tensor([0.0, -1.5, 1e308, -1e308, 5e-324, math.inf, -math.inf, math.nan], dtype=F64)
     assert torch.equal(is_finite(a), torch.isfinite(a))
     assert torch.equal(is_finite(a.float()), torch.isfinite(a.float()))
+
+
+@pytest.mark.parametrize("case", list(CASES))
+def test_solver_decrement_reuse_agrees_with_a_fresh_solve(case: str) -> None:
+    # the solver hands back its last (damped) decrement only where it may stand for the
+    # undamped one; `converged`'s stationarity test must then decide as a fresh solve does
+    x, uv, K, _, _ = make_problem(B=8, N=50, seed=7, **CASES[case])
+    xT, uvT, Kb = x.mT.contiguous(), uv.mT.contiguous(), K.expand(8, 3, 3)
+    R0, t0 = initial_pose(xT, uvT, Kb, None)
+    _, lin, dec = _levenberg_marquardt(xT, uvT, Kb, None, R0, t0, 50, 4)
+    assert dec is not None  # these problems all end with tiny damping
+    fresh = _is_stationary(lin, 50, rtol=1e-8, atol=1e-16)
+    reused = _is_stationary(lin, 50, rtol=1e-8, atol=1e-16, decrement=dec)
+    assert torch.equal(fresh, reused) and bool(fresh.all())
 
 
 def test_well_conditioned_is_the_scaled_eigenvalue_test() -> None:

@@ -712,15 +712,14 @@ def _levenberg_marquardt(
         decrement = torch.linalg.vecdot(grad, sol)
         # above the thresholds (False for NaN: such a sample stops)
         above = decrement[:, None] > torch.addcmul(atol, cost[:, None], rtol)
-        lam_used = lam
         lam = lam * above[:, 0]
         active = above[:, 1] & alive
         if not bool(active.any()):
-            # the damped decrement stands for the undamped one where the damping is
-            # tiny: with Jacobi-scaled eigenvalues above 1e-10 (`converged` requires
-            # that), lam <= 1e-6 inflates it by at most 1e4, which the looser
-            # stationarity test of `converged` absorbs
-            return Rt, lin, None if bool((lam_used > 1e-6).any()) else decrement
+            # the damped decrement stands for the undamped one where the damping is at
+            # most 1e-6 of the diagonal: with Jacobi-scaled eigenvalues above 1e-10
+            # (`converged` requires that) it is then at most 1e4 times smaller, which the
+            # looser stationarity test of `converged` absorbs
+            return Rt, lin, None if bool((damp > 1e-6 * diag).any()) else decrement
         Rt_new = _retract(Rt, sol, -1.0)
         new = _linearize_rt(prob, Rt_new)
         accept = (new.cost <= cost * (1 + 1e-12)) & new.front & active  # NaN: no
