@@ -613,7 +613,7 @@ def _solve(A: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """Batched ``A^{-1} b`` that never raises; zero where the system is singular."""
     sol, info = torch.linalg.solve_ex(A, b[..., None])
     sol = sol[..., 0]
-    ok = (info == 0) & (sol.sum(-1) * 0 == 0)  # (NaN and inf times 0 are NaN)
+    ok = (info == 0) & is_finite(sol.sum(-1))
     return torch.where(ok[:, None], sol, 0.0)
 
 
@@ -646,7 +646,8 @@ def _is_stationary(
     stationary point it is ~eps^2 * cost; the default tolerances (relative 1e-14, and 1e-24
     px^2 per unit weight for noise-free problems) are what the polish aims at, so that the
     implicit function theorem holds to working precision. ``converged`` uses looser ones.
-    ``decrement``: the (undamped) decrement at ``lin`` when the caller has it.
+    ``decrement``: the decrement at ``lin`` when the caller has it (undamped, or damped
+    little enough to stand for it, see :func:`_levenberg_marquardt`).
     """
     wsum = w if isinstance(w, int) else w.sum(-1)  # an int: that many unit weights
     dec = _newton_decrement(lin) if decrement is None else decrement.abs()
