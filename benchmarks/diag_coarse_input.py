@@ -10,12 +10,18 @@ three inputs in place of the RGB image:
 * ``pred``: the depth of a small monocular depth U-Net, trained first on the training
   images (L1 on log depth; ``--depth-steps``), then frozen.
 
+``--aux-depth W`` adds ``W`` times an L1 loss on log depth, read by a linear head from the
+image encoder's fine features (dense depth supervision of the encoder, trained jointly), and
+prints the running means of both losses every 50 steps. For scale: on the training pairs a
+single global constant scores 0.243 and each image's own median 0.179.
+
 Every ``--eval-every`` steps it prints, on 32 training and 32 held-out pairs, how the best
 ground-truth node of each image patch (overlap > 0.2) ranks among the 256 nodes by coarse
 similarity: the fraction ranked first, the median rank, the fraction in the top 5. The
 identity-pose ray prior scores 15.9 %, 6, 42.3 % on the held-out pairs (docs/models.rst).
 
     python benchmarks/diag_coarse_input.py CONFIG --input image|depth|pred [--steps 750]
+                                          [--aux-depth W]
 """
 
 from __future__ import annotations
@@ -108,6 +114,13 @@ def main() -> None:
     p.add_argument("--depth-steps", type=int, default=1500)
     p.add_argument("--eval-every", type=int, default=250)
     p.add_argument("--lr", type=float, default=3e-3)
+    p.add_argument(
+        "--aux-depth",
+        type=float,
+        default=0.0,
+        help="weight of an auxiliary L1 log-depth loss read linearly from the fine image "
+        "features (dense depth supervision of the image encoder; 0: off)",
+    )
     a = p.parse_args()
     torch.set_num_threads(1)
     torch.manual_seed(0)
@@ -115,7 +128,19 @@ def main() -> None:
     train, test = make_dataset(dcfg, "train"), make_dataset(dcfg, "test")
     mono = train_depth(train, test, a.depth_steps) if a.input == "pred" else None
     model = ReferenceModel(mcfg)
-    opt = torch.optim.AdamW(model.parameters(), lr=a.lr, weight_decay=1e-4)
+    depth_head = nn.Linear(mcfg.fine_dim, 1)
+    params = list(model.parameters()) + (list(depth_head.parameters()) if a.aux_depth else [])
+    opt = torch.optim.AdamW(params, lr=a.lr, weight_decay=1e-4)
+
+    def depth_loss(e: dict, b: Batch) -> torch.Tensor:
+        """L1 on log depth at the fine grid (ground truth: valid-pixel mean of each cell)."""
+        s = ImageEncoder.stride
+        valid = (b.depth > 0).to(b.depth.dtype)
+        num, den = F.avg_pool2d(b.depth * valid, s), F.avg_pool2d(valid, s)
+        ok = den > 0.5
+        target = (num / den.clamp_min(1e-6)).clamp_min(1e-3).log()
+        pred = depth_head(e["fine_raw_2d"]).transpose(1, 2).reshape(target.shape) + 1.0
+        return (pred - target).abs()[ok].mean()
 
     def image_of(b: Batch) -> torch.Tensor:
         if a.input == "image":
@@ -158,6 +183,7 @@ def main() -> None:
         return f"top-1 {100 * top1:.1f} %, median rank {med:.0f}, top-5 {100 * top5:.1f} %"
 
     t0 = time.perf_counter()
+    window: list[tuple[float, float]] = []  # (coarse, depth) losses, for the running means
     for step in range(a.steps + 1):
         if step % a.eval_every == 0 or step == a.steps:
             print(
@@ -179,9 +205,17 @@ def main() -> None:
             pos_overlap=mcfg.coarse_pos_overlap,
             neg_overlap=mcfg.coarse_neg_overlap,
         )
+        if a.aux_depth:
+            aux = depth_loss(e, b)
+            window.append((loss.item(), aux.item()))
+            loss = loss + a.aux_depth * aux
+            if len(window) == 50:
+                c_mean, d_mean = (sum(v) / 50 for v in zip(*window, strict=True))
+                print(f"steps to {step}: coarse {c_mean:.3f}, depth L1 {d_mean:.3f}", flush=True)
+                window.clear()
         opt.zero_grad()
         loss.backward()
-        torch.nn.utils.clip_grad_norm_(model.parameters(), 5.0)
+        torch.nn.utils.clip_grad_norm_(params, 5.0)
         opt.step()
 
 
