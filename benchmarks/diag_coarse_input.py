@@ -87,6 +87,7 @@ def _batches(data: PreparedPairs, step: int, size: int) -> Batch:
 def train_depth(data: PreparedPairs, test: PreparedPairs, steps: int) -> DepthUNet:
     net = DepthUNet()
     opt = torch.optim.AdamW(net.parameters(), lr=2e-3, weight_decay=1e-4)
+    running = 0.0
     for step in range(steps):
         b = _batches(data, step, 4)
         valid = b.depth > 0
@@ -94,6 +95,10 @@ def train_depth(data: PreparedPairs, test: PreparedPairs, steps: int) -> DepthUN
         opt.zero_grad()
         loss.backward()
         opt.step()
+        running += loss.item()
+        if (step + 1) % 500 == 0:
+            print(f"depth U-Net, steps to {step + 1}: L1 {running / 500:.3f}", flush=True)
+            running = 0.0
     net.eval()
     with torch.no_grad():
         errs = []

@@ -124,6 +124,14 @@ def test_rotation_log_matches_matrix_to_axis_angle() -> None:
     for angle in (0.0, 1e-9, 1e-5, 0.3, 2.0, 2.5, math.pi - 1e-6, math.pi):
         R = dro.axis_angle_to_matrix(angle * axis)
         torch.testing.assert_close(_rotation_log(R), dro.matrix_to_axis_angle(R))
+    # all regimes in one batch (the near-pi samples are selected per sample)
+    angle = torch.rand(64, 1, dtype=F64, generator=g) * math.pi
+    angle[::5] = math.pi
+    angle[1::5] = 0.0
+    R = dro.axis_angle_to_matrix(angle * axis)
+    out = _rotation_log(R)
+    torch.testing.assert_close(out, dro.matrix_to_axis_angle(R))
+    torch.testing.assert_close(dro.axis_angle_to_matrix(out), R)
 
 
 def _procrustes_rotation(M: torch.Tensor) -> torch.Tensor:

@@ -28,7 +28,6 @@ from torch.autograd.function import once_differentiable
 
 from ._checks import ShapeError, check_float, check_intrinsics, check_like, check_shape
 from ._pnp_init import initial_pose, is_finite
-from .camera import matrix_to_axis_angle
 
 __all__ = ["BPnP", "PnPSolution", "bpnp"]
 
@@ -581,18 +580,29 @@ _VEE_TRACE = _vee_trace_basis()
 
 
 def _rotation_log(R: torch.Tensor) -> torch.Tensor:
-    """:func:`~diffreg_ops.matrix_to_axis_angle` of (B, 3, 3) rotations, without autograd:
-    its general and small-angle regimes in a few ops; the whole batch goes to it where any
-    angle exceeds 2 pi / 3 (its near-pi regime)."""
+    """:func:`~diffreg_ops.matrix_to_axis_angle` of (B, 3, 3) rotations, without autograd,
+    in a few ops: ``angle / (2 sin(angle)) vee(R - R^T)``, and where an angle exceeds
+    2 pi / 3 the axis from the symmetric part, as there (same regimes, same sign
+    convention at pi)."""
     vt = R.flatten(1) @ _VEE_TRACE.to(R)
-    v = vt[:, :3]  # vee(R - R^T)
+    v = vt[:, :3]  # vee(R - R^T) = 2 sin(angle) axis
     cos = 0.5 * (vt[:, 3] - 1.0)
-    if bool((cos < -0.5).any()):
-        return matrix_to_axis_angle(R)
-    # angle / sin(angle), with atan2 accurate down to the smallest angles; 1 at angle 0
     sin = 0.5 * torch.linalg.vector_norm(v, dim=-1)
-    factor = torch.where(sin > 0, torch.atan2(sin, cos) / sin, 1.0)
-    return (0.5 * factor)[:, None] * v
+    angle = torch.atan2(sin, cos)  # accurate over [0, pi]
+    # angle / sin(angle): 1 at angle 0
+    rvec = (0.5 * torch.where(sin > 0, angle / sin, 1.0))[:, None] * v
+    near_pi = cos < -0.5
+    if not bool(near_pi.any()):
+        return rvec
+    # (R + R^T) / 2 - cos I = (1 - cos) axis axis^T: its column with the largest diagonal,
+    # signed to agree with vee(R - R^T) (which vanishes at pi)
+    M = 0.5 * (R + R.transpose(1, 2))
+    diag = M.diagonal(dim1=1, dim2=2)
+    diag.sub_(cos[:, None])
+    col = torch.take_along_dim(M, diag.argmax(-1)[:, None, None].expand(-1, 3, 1), 2)[..., 0]
+    signed = torch.where((col * v).sum(-1) < 0, -angle, angle)
+    rvec_pi = col * (signed[:, None] / torch.linalg.vector_norm(col, dim=-1, keepdim=True))
+    return torch.where(near_pi[:, None], rvec_pi, rvec)
 
 
 def _log_jacobian_t(phi: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
