@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import time
+from pathlib import Path
 
 import torch
 import torch.nn.functional as F
@@ -120,6 +121,13 @@ def main() -> None:
     p.add_argument("--eval-every", type=int, default=250)
     p.add_argument("--lr", type=float, default=3e-3)
     p.add_argument(
+        "--depth-ckpt",
+        default=None,
+        help="with --input pred: load the depth U-Net from this file if it exists, else "
+        "train it and save it there",
+    )
+    p.add_argument("--threads", type=int, default=1, help="torch threads")
+    p.add_argument(
         "--aux-depth",
         type=float,
         default=0.0,
@@ -127,11 +135,20 @@ def main() -> None:
         "features (dense depth supervision of the image encoder; 0: off)",
     )
     a = p.parse_args()
-    torch.set_num_threads(1)
+    torch.set_num_threads(a.threads)
     torch.manual_seed(0)
     mcfg, dcfg, _ = load_config(a.config)
     train, test = make_dataset(dcfg, "train"), make_dataset(dcfg, "test")
-    mono = train_depth(train, test, a.depth_steps) if a.input == "pred" else None
+    mono = None
+    if a.input == "pred":
+        if a.depth_ckpt is not None and Path(a.depth_ckpt).exists():
+            mono = DepthUNet()
+            mono.load_state_dict(torch.load(a.depth_ckpt, weights_only=True))
+            mono.eval()
+        else:
+            mono = train_depth(train, test, a.depth_steps)
+            if a.depth_ckpt is not None:
+                torch.save(mono.state_dict(), a.depth_ckpt)
     model = ReferenceModel(mcfg)
     depth_head = nn.Linear(mcfg.fine_dim, 1)
     params = list(model.parameters()) + (list(depth_head.parameters()) if a.aux_depth else [])
