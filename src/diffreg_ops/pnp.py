@@ -581,9 +581,9 @@ _VEE_TRACE = _vee_trace_basis()
 
 def _rotation_log(R: torch.Tensor) -> torch.Tensor:
     """:func:`~diffreg_ops.matrix_to_axis_angle` of (B, 3, 3) rotations, without autograd,
-    in a few ops: ``angle / (2 sin(angle)) vee(R - R^T)``, and where an angle exceeds
-    2 pi / 3 the axis from the symmetric part, as there (same regimes, same sign
-    convention at pi)."""
+    in a few ops: ``angle / (2 sin(angle)) vee(R - R^T)``, and for the samples whose angle
+    exceeds 2 pi / 3 the axis from the symmetric part (that function's near-pi regime, with
+    its sign convention at pi)."""
     vt = R.flatten(1) @ _VEE_TRACE.to(R)
     v = vt[:, :3]  # vee(R - R^T) = 2 sin(angle) axis
     cos = 0.5 * (vt[:, 3] - 1.0)
