@@ -72,43 +72,87 @@ class _Linearization(NamedTuple):
     grad: torch.Tensor  # (B, 6)  dC/dxi
     hess: torch.Tensor  # (B, 6, 6)  Gauss-Newton Hessian
     front: torch.Tensor  # (B,)  every weighted point has Z > 0
-    packed: torch.Tensor | None = None  # (B, 43): hess, grad, cost (the others are views)
 
 
-def _unpack(packed: torch.Tensor, front: torch.Tensor) -> _Linearization:
-    return _Linearization(
-        packed[:, 42], packed[:, 36:42], packed[:, :36].view(-1, 6, 6), front, packed
+# The solver carries each sample's state in one row of a (B, 57) buffer, so that the
+# per-sample accept/reject is one `where` and every field is a view made once (each
+# indexing op costs a dispatch): [R | t] (12, row-major), then the linearisation at that
+# pose: Gauss-Newton Hessian (36), gradient (6), cost, the smallest depth of a weighted
+# point (cheirality: > 0), and the damping.
+_RT, _HESS, _GRAD, _COST, _MINZ, _LAM, _WIDTH = 0, 12, 48, 54, 55, 56, 57
+
+
+class _State(NamedTuple):
+    buf: torch.Tensor  # (B, 57)
+    Rt: torch.Tensor  # (B, 3, 4)
+    R: torch.Tensor  # (B, 3, 3)
+    t: torch.Tensor  # (B, 3)
+    t_col: torch.Tensor  # (B, 3, 1)
+    packed: torch.Tensor  # (B, 43): hess, grad, cost (what the moment map writes)
+    hess: torch.Tensor  # (B, 6, 6)
+    diag: torch.Tensor  # (B, 6) its diagonal
+    grad: torch.Tensor  # (B, 6)
+    grad_col: torch.Tensor  # (B, 6, 1)
+    cost: torch.Tensor  # (B,)
+    cost_col: torch.Tensor  # (B, 1)
+    minz: torch.Tensor  # (B,)
+    lam: torch.Tensor  # (B,)
+    lam_col: torch.Tensor  # (B, 1)
+
+
+def _state(like: torch.Tensor) -> _State:
+    B = like.shape[0]
+    buf = like.new_zeros(B, _WIDTH)
+    Rt_flat, hess_flat, grad, cost_col, _, lam_col = buf.split([12, 36, 6, 1, 1, 1], 1)
+    Rt, hess = Rt_flat.view(B, 3, 4), hess_flat.view(B, 6, 6)
+    R, t_col = Rt.split([3, 1], 2)
+    cost, minz, lam = buf[:, _COST:].unbind(1)
+    return _State(
+        buf,
+        Rt,
+        R,
+        t_col.view(B, 3),
+        t_col,
+        buf[:, _HESS:_MINZ],
+        hess,
+        hess.diagonal(dim1=-2, dim2=-1),
+        grad,
+        grad.view(B, 6, 1),
+        cost,
+        cost_col,
+        minz,
+        lam,
+        lam_col,
     )
 
 
+def _as_linearization(st: _State) -> _Linearization:
+    return _Linearization(st.cost, st.grad, st.hess, st.minz > 0)
+
+
 class _Geometry(NamedTuple):
-    # points are laid out last, (B, k, N), so elementwise work vectorises along N
+    # points are laid out last, (B, k, N), so elementwise work vectorises along N; the
+    # rows come as views too (every indexing op costs a dispatch)
     X: torch.Tensor  # (B, 3, N) camera-frame points
     inv_z: torch.Tensor  # (B, N), 1/|Z| (clamped; the callers check cheirality)
+    iz_col: torch.Tensor  # (B, 1, N) the same
     n: torch.Tensor  # (B, 3, N) (X/Z, Y/Z, 1)
-    e: torch.Tensor  # (B, 2, N) (u - cx, v - cy) of the projection
+    n_xy: torch.Tensor  # (B, 2, N) its first two rows
+    xn: torch.Tensor  # (B, N)
+    yn: torch.Tensor  # (B, N)
+    e: torch.Tensor  # (B, 2, N) (u - cx, v - cy) of the projection: K_2 n_xy
+    eu: torch.Tensor  # (B, N)
+    ev: torch.Tensor  # (B, N)
     r: torch.Tensor  # (B, 2, N) residual (u, v) - (u, v)_obs
     p: torch.Tensor  # (B, 3, N) Z (d pi / dX)^T r = (fx r_u, s r_u + fy r_v, -(e . r))
+    p_rows: tuple[torch.Tensor, torch.Tensor, torch.Tensor]  # its rows, (B, N) each
     # the buffers n, inv_z and p live in (for _second_order_terms, which fills the rest)
     left: torch.Tensor  # (B, 4, N) (x_n, y_n, 1, 1/|Z|)
     right: torch.Tensor  # (B, 9, N) (n x p, p / |Z|, p)
+    cross_rows: tuple[torch.Tensor, torch.Tensor, torch.Tensor]  # rows 0-2 of `right`
+    pz: torch.Tensor  # (B, 3, N) rows 3-5 of `right`
     kf: tuple[torch.Tensor, torch.Tensor, torch.Tensor]  # fx, fy, s of K, each (B, 1)
-
-    @property
-    def xn(self) -> torch.Tensor:
-        return self.n[:, 0]
-
-    @property
-    def yn(self) -> torch.Tensor:
-        return self.n[:, 1]
-
-    @property
-    def eu(self) -> torch.Tensor:
-        return self.e[:, 0]
-
-    @property
-    def ev(self) -> torch.Tensor:
-        return self.e[:, 1]
+    K2: torch.Tensor  # (B, 2, 2) [[fx, s], [0, fy]]
 
 
 def _geometry(
@@ -120,23 +164,47 @@ def _geometry(
     # (bool-mask ops are several times slower than arithmetic on CPU, so none here: points
     # behind the camera get a finite stand-in depth |Z|; the callers check cheirality)
     left = x.new_empty(B, 4, N)
-    n, inv_z = left[:, :3], left[:, 3]
-    torch.reciprocal(X[:, 2].abs().clamp_min_(1e-12), out=inv_z)
-    n[:, 2] = 1.0
-    torch.mul(X[:, :2], inv_z[:, None], out=n[:, :2])
+    n_xy, one, iz_col = left.split([2, 1, 1], 1)
+    torch.abs(X[:, 2:], out=iz_col).clamp_min_(1e-12).reciprocal_()
+    one.fill_(1.0)
+    torch.mul(X[:, :2], iz_col, out=n_xy)
+    xn, yn, _, inv_z = left.unbind(1)
     # (elementwise, not bmm: small-matrix bmm is slow, worse with out=)
-    fx, fy, s = K[:, 0, 0, None], K[:, 1, 1, None], K[:, 0, 1, None]
-    xn, yn = n[:, 0], n[:, 1]
+    K2 = K[:, :2, :2].triu()  # (the model reads fx, s, fy, cx, cy of K, nothing else)
+    fx, s, _, fy = K2.reshape(B, 4).split(1, 1)
     e = x.new_empty(B, 2, N)
-    torch.mul(xn, fx, out=e[:, 0]).addcmul_(yn, s)
-    torch.mul(yn, fy, out=e[:, 1])
+    eu, ev = e.unbind(1)
+    torch.mul(xn, fx, out=eu).addcmul_(yn, s)
+    torch.mul(yn, fy, out=ev)
     r = torch.sub(e, uv_obs).add_(K[:, :2, 2:])
+    ru, rv = r.unbind(1)
     right = x.new_empty(B, 9, N)
-    p = right[:, 6:9]
-    torch.mul(r[:, 0], fx, out=p[:, 0])
-    torch.mul(r[:, 1], fy, out=p[:, 1]).addcmul_(r[:, 0], s)
-    torch.sum(e * r, 1, out=p[:, 2]).neg_()
-    return _Geometry(X, inv_z, n, e, r, p, left, right, (fx, fy, s))
+    cross, pz, p = right.split(3, 1)
+    p0, p1, p2 = p.unbind(1)
+    torch.mul(ru, fx, out=p0)
+    torch.mul(rv, fy, out=p1).addcmul_(ru, s)
+    torch.mul(eu, ru, out=p2).addcmul_(ev, rv).neg_()
+    return _Geometry(
+        X,
+        inv_z,
+        iz_col,
+        left[:, :3],
+        n_xy,
+        xn,
+        yn,
+        e,
+        eu,
+        ev,
+        r,
+        p,
+        (p0, p1, p2),
+        left,
+        right,
+        cross.unbind(1),
+        pz,
+        (fx, fy, s),
+        K2,
+    )
 
 
 def _jacobian(K: torch.Tensor, g: _Geometry) -> tuple[torch.Tensor, torch.Tensor]:
@@ -191,7 +259,7 @@ def _lift(w: torch.Tensor) -> torch.Tensor:
 # G (it depends only on K), applied by one more tiny bmm.
 class _Problem(NamedTuple):
     """Per-solve constants of :func:`_linearize` (x (B,3,N), uv (B,2,N)), and the scratch
-    rows with the views into them that every linearisation writes (made once: every
+    buffers with the views into them that every linearisation writes (made once: every
     indexing op costs a dispatch)."""
 
     x: torch.Tensor
@@ -199,7 +267,7 @@ class _Problem(NamedTuple):
     sw_col: torch.Tensor | None  # (B, 1, N)
     fx: torch.Tensor  # (B, 1)
     fy: torch.Tensor  # (B, 1)
-    s: torch.Tensor  # (B, 1) skew
+    s: torch.Tensor | None  # (B, 1) skew; None: zero for every sample
     cu: torch.Tensor  # (B, N) cx - u_obs: r_u = fx x_n + s y_n + cu
     cv: torch.Tensor  # (B, N) cy - v_obs: r_v = fy y_n + cv
     gmap: torch.Tensor  # (B, 121, 43): G -> (hess (36), grad (6), cost); (121, 43) if K is shared
@@ -209,6 +277,17 @@ class _Problem(NamedTuple):
     views: tuple[torch.Tensor, ...]  # see _prepare
     xy: torch.Tensor  # (B, 2, N) (x_n, y_n): rows 1-2 of `rows`, or scratch when weighted
     xy_views: tuple[torch.Tensor, ...]  # x_n (B, N), y_n (B, N), x_n (B, 1, N)
+    X: torch.Tensor  # (B, 3, N) scratch: camera-frame points
+    Z: torch.Tensor  # (B, N) its depth row
+    XY: torch.Tensor  # (B, 2, N) its first two rows
+    iz: torch.Tensor  # (B, N) 1/|Z|: the row of `rows` (unit weights) or scratch
+    iz_col: torch.Tensor  # (B, 1, N) the same
+    zlift: torch.Tensor | None  # (B, N) scratch for Z + lift
+    G: torch.Tensor  # (B, 11, 11) scratch: the moment matrix
+    G_flat: torch.Tensor  # (B, 121), or (B, 1, 121) when gmap is per sample
+    hat: torch.Tensor  # (3, 9) see _hat_basis
+    sinc_scale: torch.Tensor  # (2,) 1 / pi, 1 / (2 pi)
+    eye3: torch.Tensor  # (3, 3)
 
 
 def _moment_map_basis() -> torch.Tensor:
@@ -249,43 +328,40 @@ def _prepare(
     x: torch.Tensor, uv: torch.Tensor, K: torch.Tensor, w: torch.Tensor | None
 ) -> _Problem:
     B, _, N = x.shape
-    cu = K[:, 0, 2:] - uv[:, 0]
-    cv = K[:, 1, 2:] - uv[:, 1]
+    cu, cv = (K[:, :2, 2:] - uv).unbind(1)
     a = x.new_empty(B, 11, N)
     if w is None:
-        sw = sw_col = lift = None
+        sw = sw_col = lift = zlift = None
         a[:, 0] = 1.0
         xy = a[:, 1:3]
+        iz = a[:, 6]
     else:
         sw = w.sqrt()
         sw_col = sw[:, None]
         lift = _lift(w)
+        zlift = torch.empty_like(w)
         a[:, 0] = sw
         xy = x.new_empty(B, 2, N)
+        iz = torch.empty_like(w)
     fx, fy, s = K[:, 0, 0, None], K[:, 1, 1, None], K[:, 0, 1, None]
     # one K for the whole batch (expanded, stride 0): one map, applied by one mm
-    gmap = _moment_map(K[:1])[0] if K.stride(0) == 0 else _moment_map(K)
+    shared = K.stride(0) == 0
+    gmap = _moment_map(K[:1])[0] if shared else _moment_map(K)
+    G = x.new_empty(B, 11, 11)
+    X = x.new_empty(B, 3, N)
     # views: 1/|Z| slot, (x_n, y_n) slot, r_u, r_v, (r_u, r_v), (x_n^2, x_n y_n), y_n^2,
     # (x_n/Z, y_n/Z), row 2 (y_n, times sqrt(w))
-    views = (
-        a[:, 6],
-        a[:, 1:3],
-        a[:, 9],
-        a[:, 10],
-        a[:, 9:11],
-        a[:, 3:5],
-        a[:, 5],
-        a[:, 7:9],
-        a[:, 2],
-    )
-    xy_views = (xy[:, 0], xy[:, 1], xy[:, :1])
+    row = a.unbind(1)
+    _, xy_slot, sq, _, _, z_slot, r = a.split([1, 2, 2, 1, 1, 2, 2], 1)
+    views = (row[6], xy_slot, row[9], row[10], r, sq, row[5], z_slot, row[2])
+    xy_views = (*xy.unbind(1), xy[:, :1])
     return _Problem(
         x,
         sw,
         sw_col,
         fx,
         fy,
-        s,
+        s if bool((s != 0).any()) else None,
         cu,
         cv,
         gmap,
@@ -295,6 +371,17 @@ def _prepare(
         views,
         xy,
         xy_views,
+        X,
+        X[:, 2],
+        X[:, :2],
+        iz,
+        iz[:, None],
+        zlift,
+        G,
+        G.view(B, 121) if shared else G.view(B, 1, 121),
+        _HAT.to(x),
+        x.new_tensor([1 / math.pi, 0.5 / math.pi]),
+        torch.eye(3, dtype=x.dtype, device=x.device),
     )
 
 
@@ -305,34 +392,31 @@ def _linearize(
     w: torch.Tensor | None,
     R: torch.Tensor,
     t: torch.Tensor,
-    prob: _Problem | None = None,
 ) -> _Linearization:
     """Cost, gradient, Gauss-Newton Hessian and cheirality at (R, t); x (B,3,N), uv (B,2,N).
 
-    ``w`` None means unit weights; ``prob`` (from :func:`_prepare`) caches the per-solve
-    constants and scratch buffers."""
-    p = _prepare(x, uv_obs, K, w) if prob is None else prob
-    return _linearize_rt(p, torch.cat([R, t[:, :, None]], -1))
+    ``w`` None means unit weights."""
+    st = _state(x)
+    st.R.copy_(R)
+    st.t.copy_(t)
+    _linearize_into(_prepare(x, uv_obs, K, w), st)
+    return _as_linearization(st)
 
 
-def _linearize_rt(p: _Problem, Rt: torch.Tensor) -> _Linearization:
-    """:func:`_linearize` at the pose ``[R | t]`` (B, 3, 4)."""
+def _linearize_into(p: _Problem, st: _State) -> None:
+    """Writes the linearisation at the pose ``st.Rt`` into ``st`` (hess, grad, cost, minz)."""
     a = p.rows
     v_iz, v_xy, v_ru, v_rv, v_r, v_sq, v_y2, v_z, v_y = p.views
     xn, yn, xn_col = p.xy_views
-    X = torch.baddbmm(Rt[:, :, 3:], Rt[:, :, :3], p.x)
-    Z = X[:, 2]
+    torch.baddbmm(st.t_col, st.R, p.x, out=p.X)
     # (bool-mask ops are several times slower than arithmetic on CPU, so none here: points
-    # behind the camera get a finite stand-in depth |Z|; cheirality is checked below)
-    z_abs = Z.abs().clamp_min_(1e-12)
+    # behind the camera get a finite stand-in depth |Z|; cheirality is checked by minz)
     # (elementwise ops with out= write straight into the rows; small-matrix bmm would not)
-    if p.sw is None:
-        iz = torch.reciprocal(z_abs, out=v_iz)
-    else:
-        iz = z_abs.reciprocal_()
-    iz_col = iz[:, None]
-    torch.mul(X[:, :2], iz_col, out=p.xy)
-    torch.addcmul(p.cu, p.fx, xn, out=v_ru).addcmul_(p.s, yn)
+    iz = torch.abs(p.Z, out=p.iz).clamp_min_(1e-12).reciprocal_()
+    torch.mul(p.XY, p.iz_col, out=p.xy)
+    torch.addcmul(p.cu, p.fx, xn, out=v_ru)
+    if p.s is not None:
+        v_ru.addcmul_(p.s, yn)
     torch.addcmul(p.cv, p.fy, yn, out=v_rv)
     if p.sw is not None and p.sw_col is not None:
         v_r.mul_(p.sw_col)
@@ -340,15 +424,17 @@ def _linearize_rt(p: _Problem, Rt: torch.Tensor) -> _Linearization:
         torch.mul(iz, p.sw, out=v_iz)
     torch.mul(v_xy, xn_col, out=v_sq)
     torch.mul(v_y, yn, out=v_y2)
-    torch.mul(v_xy, iz_col, out=v_z)
-    G = torch.bmm(a, p.rows_t)
+    torch.mul(v_xy, p.iz_col, out=v_z)
+    torch.bmm(a, p.rows_t, out=p.G)
     if p.gmap.dim() == 2:
-        out = G.view(-1, 121) @ p.gmap
+        torch.mm(p.G_flat, p.gmap, out=st.packed)
     else:
-        out = torch.bmm(G.view(-1, 1, 121), p.gmap).view(-1, 43)
+        torch.bmm(p.G_flat, p.gmap, out=st.packed.view(-1, 1, 43))
     # every weighted point in front: zero-weight points are lifted out of the minimum
-    ok = (Z if p.lift is None else Z + p.lift).amin(-1) > 0
-    return _unpack(out, ok)
+    if p.lift is None or p.zlift is None:
+        torch.amin(p.Z, -1, out=st.minz)
+    else:
+        torch.amin(torch.add(p.Z, p.lift, out=p.zlift), -1, out=st.minz)
 
 
 def exact_hessian(
@@ -389,15 +475,15 @@ def _second_order_terms(K: torch.Tensor, w: torch.Tensor | None, g: _Geometry) -
     ``sum 2 w p n^T`` all come from one bmm of ``(x_n, y_n, 1, 1/Z)`` against
     ``[n x p; p/Z; p]``."""
     B = g.X.shape[0]
-    xn, yn, iz, p = g.xn, g.yn, g.inv_z, g.p
-    p0, p1, p2 = p[:, 0], p[:, 1], p[:, 2]
-    right = g.right  # its rows 6-8 are p
-    torch.mul(yn, p2, out=right[:, 0]).sub_(p1)  # n x p
-    torch.addcmul(p0, xn, p2, value=-1.0, out=right[:, 1])
-    torch.mul(xn, p1, out=right[:, 2]).addcmul_(yn, p0, value=-1.0)
-    torch.mul(p, iz[:, None], out=right[:, 3:6])
+    xn, yn = g.xn, g.yn
+    p0, p1, p2 = g.p_rows
+    c0, c1, c2 = g.cross_rows
+    torch.mul(yn, p2, out=c0).sub_(p1)  # n x p
+    torch.addcmul(p0, xn, p2, value=-1.0, out=c1)
+    torch.mul(xn, p1, out=c2).addcmul_(yn, p0, value=-1.0)
+    torch.mul(g.p, g.iz_col, out=g.pz)
     left = g.left if w is None else g.left * w[:, None]  # (x_n, y_n, 1, 1/Z), weighted
-    T = left @ right.transpose(1, 2)  # (B, 4, 9)
+    T = torch.bmm(left, g.right.mT)  # (B, 4, 9)
     return (T.view(B, 36) @ _SECOND_ORDER_MAP.to(T)).view(B, 6, 6)
 
 
@@ -460,68 +546,59 @@ def _stationarity_vjp(
     plain restatement of ``S``.
     """
     g = _geometry(x, uv_obs, K, R, t) if geometry is None else geometry
-    iz, n, p = g.inv_z, g.n, g.p
-    fx, fy, s = g.kf
+    p = g.p
     B, _, N = g.X.shape
-    Aw = _hat(v[:, :3])
-    b = torch.baddbmm(v[:, 3:, None], Aw, g.X).mul_(iz[:, None])  # (v_w x X + v_t) / Z
-    bz = b[:, 2:]
-    d = torch.addcmul(b[:, :2], n[:, :2], bz, value=-1.0)
+    Awt = (v @ _HAT_T.to(v)).view(B, 3, 4)  # [hat(v_w) | v_t]
+    b = torch.bmm(Awt, g.left)  # (v_w x X + v_t) / Z = v_w x n + v_t / Z
+    bxy, bz = b.split([2, 1], 1)
+    d = torch.addcmul(bxy, g.n_xy, bz, value=-1.0)  # q = K_2 d
     w2: torch.Tensor | float = 2.0 if w is None else (2.0 * w)[:, None]
     gc = None if cost_grad is None else cost_grad[:, None, None]
     grad_x = grad_uv = gK = grad_w = None
     # with unit weights and no cost gradient, dS/du_obs = -2 q: q is then computed times
-    # alpha = -2 straight into the (B, N, 2) layout of that gradient (no extra pass)
+    # -2 straight into the (B, N, 2) layout of that gradient (one bmm, no extra pass)
     direct_uv = points_first and w is None and gc is None and needs[1]
-    alpha = -2.0 if direct_uv else 1.0
     if direct_uv:
         q_pf = g.X.new_empty(B, N, 2) if out is None else out[1]
-        q = q_pf.transpose(1, 2)
-    else:
-        q = g.X.new_empty(B, 2, N)  # D a = K_2 d (times alpha)
-    torch.mul(d[:, 0], fx * alpha, out=q[:, 0]).addcmul_(d[:, 1], s * alpha)
-    torch.mul(d[:, 1], fy * alpha, out=q[:, 1])
-    ia = 1.0 / alpha
-    if needs[3] and w is not None:
+        grad_uv = torch.bmm(d.mT, -2.0 * g.K2.mT, out=q_pf)
+    q = None if direct_uv and not needs[2] else g.K2 @ d
+    if needs[3] and w is not None and q is not None:
         qw = q if gc is None else torch.addcmul(q, g.r, gc, value=0.5)
         grad_w = 2.0 * (g.r * qw).sum(1)
-    if needs[1]:
-        if direct_uv:
-            grad_uv = q_pf
+    if needs[1] and not direct_uv and q is not None:
+        qu = q if gc is None else torch.addcmul(q, g.r, gc)
+        if points_first:  # one strided pass writes the (B, N, 2) layout
+            grad_uv = q.new_empty(B, N, 2) if out is None else out[1]
+            ws = -w2.transpose(1, 2) if isinstance(w2, torch.Tensor) else -w2
+            torch.mul(qu.transpose(1, 2), ws, out=grad_uv)
         else:
-            qu = q if gc is None else torch.addcmul(q, g.r, gc)
-            if points_first:  # one strided pass writes the (B, N, 2) layout
-                grad_uv = q.new_empty(B, N, 2) if out is None else out[1]
-                ws = -w2.transpose(1, 2) if isinstance(w2, torch.Tensor) else -w2
-                torch.mul(qu.transpose(1, 2), ws, out=grad_uv)
-            else:
-                grad_uv = qu * (-w2) if isinstance(w2, torch.Tensor) else -w2 * qu
+            grad_uv = qu * (-w2) if isinstance(w2, torch.Tensor) else -w2 * qu
     if needs[0]:
-        G = torch.baddbmm(p * bz, Aw, p, beta=-1.0, alpha=-1.0)  # -p b_z - v_w x p
+        G = torch.baddbmm(p * bz, Awt[:, :, :3], p, beta=-1.0, alpha=-1.0)  # -p b_z - v_w x p
         if gc is not None:
             G.addcmul_(p, gc)
-        G[:, 0].addcmul_(q[:, 0], fx, value=ia)  # + K_2^T q
-        G[:, 1].addcmul_(q[:, 0], s, value=ia).addcmul_(q[:, 1], fy, value=ia)
-        G2 = G[:, 2]  # - e . q - p . b
-        G2.addcmul_(g.e[:, 0], q[:, 0], value=-ia).addcmul_(g.e[:, 1], q[:, 1], value=-ia)
-        G2.addcmul_(p[:, 0], b[:, 0], value=-1.0).addcmul_(p[:, 1], b[:, 1], value=-1.0)
-        G2.addcmul_(p[:, 2], b[:, 2], value=-1.0)
+        # + [K_2^T q; -e . q] with K_2^T q = K_2^T K_2 d =: u and e . q = n_xy . u; - p . b
+        u = (g.K2.mT @ g.K2) @ d
+        Gxy, G2 = G.split([2, 1], 1)
+        Gxy.add_(u)
+        G2.sub_(torch.linalg.vecdot(g.n_xy, u, dim=1)[:, None])
+        G2.sub_(torch.linalg.vecdot(p, b, dim=1)[:, None])
         if w is None:  # (the factor 2 goes on R)
-            G *= iz[:, None]
+            G *= g.iz_col
             R = 2.0 * R
         else:
-            G *= (iz * (2.0 * w))[:, None]
+            G *= (g.inv_z * (2.0 * w))[:, None]
         if not points_first:
             grad_x = R.transpose(1, 2) @ G
         elif out is None:
             grad_x = G.transpose(1, 2) @ R
         else:
             grad_x = torch.bmm(G.transpose(1, 2), R, out=out[0])
-    if needs[2]:
-        left = torch.cat([q if alpha == 1.0 else q * ia, g.r], 1)
+    if needs[2] and q is not None:
+        left = torch.cat([q, g.r], 1)
         if isinstance(w2, torch.Tensor):
             left = left * w2
-        P = (2.0 if w is None else 1.0) * (left @ torch.cat([n, d], 1).transpose(1, 2))
+        P = (2.0 if w is None else 1.0) * (left @ torch.cat([g.n, d], 1).transpose(1, 2))
         gK = torch.zeros_like(K)
         gK[:, 0, 0] = P[:, 0, 0] + P[:, 2, 3]
         gK[:, 0, 1] = P[:, 0, 1] + P[:, 2, 4]
@@ -545,26 +622,35 @@ def _hat_basis() -> torch.Tensor:
 _HAT = _hat_basis()
 
 
-def _retract(Rt: torch.Tensor, delta: torch.Tensor, sign: float = 1.0) -> torch.Tensor:
-    """``R <- Exp(dw) R, t <- Exp(dw) t + dt`` on ``[R | t]`` (B, 3, 4) for the step
-    ``(dw, dt) = sign * delta``, for the solver's (detached) steps.
+def _hat_t_basis() -> torch.Tensor:
+    """(6, 12) with ``(v @ basis).view(3, 4) == [hat(v[:3]) | v[3:]]``."""
+    E = torch.zeros(6, 3, 4, dtype=torch.float64)
+    E[:3, :, :3] = _HAT.view(3, 3, 3)
+    E[3:, :, 3] = torch.eye(3, dtype=torch.float64)
+    return E.reshape(6, 12)
+
+
+_HAT_T = _hat_t_basis()
+
+
+def _retract(p: _Problem, src: _State, step: torch.Tensor, sign: float, dst: _State) -> None:
+    """``R <- Exp(dw) R, t <- Exp(dw) t + dt`` from ``src.Rt`` into ``dst.Rt``, for the
+    step ``(dw, dt) = sign * step`` (``step`` (B, 6, 1)), for the solver's (detached) steps.
 
     Rodrigues with ``sin(th)/th = sinc(th/pi)`` and ``(1 - cos th)/th^2 =
     sinc(th/(2 pi))^2 / 2``, exact down to ``th = 0``; a few fused ops, as this runs in
     every solver iteration (:func:`~diffreg_ops.axis_angle_to_matrix` is the
     differentiable version).
     """
-    dw = delta[:, :3]
-    theta = dw.norm(dim=-1)[:, None, None]
-    W = _hat(dw)  # (the sign goes on the odd term: hat(sign dw) = sign hat(dw))
+    dw = step[:, :3, 0]
+    W = (dw @ p.hat).view(-1, 3, 3)  # (the sign goes on the odd term: hat(sign dw) = sign hat(dw))
+    theta = torch.linalg.vector_norm(dw, dim=-1, keepdim=True)
     # a = sinc(th / pi) and sqrt(2 b) = sinc(th / (2 pi)) in one op
-    ab = torch.sinc(theta * theta.new_tensor([1 / math.pi, 0.5 / math.pi]))
-    a, b2 = ab[..., :1], ab[..., 1:]
-    dR = torch.baddbmm(a * W, b2.square() * W, W, alpha=0.5, beta=sign)
-    dR.diagonal(dim1=-2, dim2=-1).add_(1.0)
-    out = dR @ Rt
-    out[:, :, 3].add_(delta[:, 3:], alpha=sign)
-    return out
+    a, b2 = torch.sinc(theta * p.sinc_scale).view(-1, 2, 1, 1).unbind(1)
+    bW = b2 * W
+    dR = torch.baddbmm(torch.addcmul(p.eye3, a, W, value=sign), bW, bW, alpha=0.5)
+    torch.matmul(dR, src.Rt, out=dst.Rt)
+    dst.t.add_(step[:, 3:, 0], alpha=sign)
 
 
 def _vee_trace_basis() -> torch.Tensor:
@@ -664,15 +750,6 @@ def _is_stationary(
     return dec <= rtol * lin.cost + atol * wsum
 
 
-def _select(mask: torch.Tensor, new: _Linearization, old: _Linearization) -> _Linearization:
-    if new.packed is None or old.packed is None:
-        return _Linearization(
-            *(torch.where(_expand(mask, a), b, a) for a, b in zip(old[:4], new[:4], strict=True))
-        )
-    packed = torch.where(mask[:, None], new.packed, old.packed)
-    return _unpack(packed, torch.where(mask, new.front, old.front))
-
-
 # the solver's relative decrement tolerances: undamped polish below the first, stop below
 # the second (see _levenberg_marquardt)
 _POLISH_RTOL, _STOP_RTOL = 1e-10, 1e-14
@@ -695,55 +772,53 @@ def _levenberg_marquardt(
     Every line below is a batched op on tiny tensors, so the loop is written for few ops:
     they, not the arithmetic, are the cost at moderate N."""
     prob = _prepare(x, uv, K, w)
-    # the pose is carried as one (B, 3, 4) [R | t] and the linearisation as one packed
-    # (B, 43) tensor, so that the per-sample accept/reject is two `where`s
-    Rt = torch.cat([R, t[:, :, None]], -1)
-    lin = _linearize_rt(prob, Rt)
-    lam = torch.full_like(lin.cost, 1e-6)  # damping relative to diag(H); 0 = Gauss-Newton
-    alive = is_finite(lin.cost)  # not failed
+    # the current state, and the trial state of a step (see _State)
+    st, new = _state(x), _state(x)
+    st.R.copy_(R)
+    st.t.copy_(t)
+    st.lam.fill_(1e-6)  # damping relative to diag(H); 0 = Gauss-Newton
+    _linearize_into(prob, st)
+    alive = is_finite(st.cost)  # not failed
     wsum: torch.Tensor | float = float(x.shape[-1]) if w is None else w.sum(-1)
     # the decrement thresholds (B, 2) are rtol * cost + atol: below the first, undamped
     # Gauss-Newton polish (drives the gradient to round-off, which the implicit function
     # theorem needs); below the second, the sample is done
-    rtol = Rt.new_tensor([_POLISH_RTOL, _STOP_RTOL])
+    rtol = x.new_tensor([_POLISH_RTOL, _STOP_RTOL])
     atol = (
-        Rt.new_tensor([1e-18 * wsum, 1e-24 * wsum])
+        x.new_tensor([1e-18 * wsum, 1e-24 * wsum])
         if isinstance(wsum, float)
-        else wsum[:, None] * Rt.new_tensor([1e-18, 1e-24])
+        else wsum[:, None] * x.new_tensor([1e-18, 1e-24])
     )
-    eye = torch.eye(6, dtype=Rt.dtype, device=Rt.device)
+    eye = torch.eye(6, dtype=x.dtype, device=x.device)
     for _ in range(max_iters + polish_iters):
-        hess, grad, cost = lin.hess, lin.grad, lin.cost
-        diag = torch.diagonal(hess, dim1=-2, dim2=-1)
-        damp = diag.clamp_min(1e-12 * diag.amax(-1, keepdim=True)).mul_(lam[:, None])
+        damp = st.diag.clamp_min(1e-12 * st.diag.amax(-1, keepdim=True)).mul_(st.lam_col)
         # (H + lam D) s = g: the step is -s; a singular system gives inf/NaN, zeroed
-        sol = torch.linalg.solve_ex(torch.addcmul(hess, eye, damp[:, :, None]), grad[..., None])[0]
-        sol = sol[..., 0].nan_to_num_(0.0, 0.0, 0.0)
-        # g^T (H + lam D)^-1 g: the Newton decrement, up to the (tiny) damping
-        decrement = torch.linalg.vecdot(grad, sol)
+        sol = torch.linalg.solve_ex(torch.addcmul(st.hess, eye, damp[:, :, None]), st.grad_col)[0]
+        sol.nan_to_num_(0.0, 0.0, 0.0)
+        # g^T (H + lam D)^-1 g: the Newton decrement, up to the (tiny) damping; (B, 1)
+        decrement = torch.linalg.vecdot(st.grad_col, sol, dim=1)
         # above the thresholds (False for NaN: such a sample stops)
-        above = decrement[:, None] > torch.addcmul(atol, cost[:, None], rtol)
-        lam = lam * above[:, 0]
+        above = decrement > torch.addcmul(atol, st.cost_col, rtol)
+        st.lam.mul_(above[:, 0])
         active = above[:, 1] & alive
         if not bool(active.any()):
             # the damped decrement stands for the undamped one where the damping is at
             # most 1e-6 of the diagonal: with Jacobi-scaled eigenvalues above 1e-10
             # (`converged` requires that) it is then at most 1e4 times smaller, which the
             # looser stationarity test of `converged` absorbs
-            return Rt, lin, None if bool((damp > 1e-6 * diag).any()) else decrement
-        Rt_new = _retract(Rt, sol, -1.0)
-        new = _linearize_rt(prob, Rt_new)
-        accept = (new.cost <= cost * (1 + 1e-12)) & new.front & active  # NaN: no
-        Rt = torch.where(accept[:, None, None], Rt_new, Rt)
-        lin = _select(accept, new, lin)
-        # samples that are not active keep their state (a sample never depends on others)
-        lam = torch.where(accept, lam * 0.1, torch.where(active, (lam * 10).clamp_min(1e-6), lam))
-        alive = alive & (lam <= 1e12)
-    return Rt, lin, None
-
-
-def _expand(mask: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
-    return mask.reshape(mask.shape + (1,) * (like.dim() - 1))
+            tiny = not bool((damp > 1e-6 * st.diag).any())
+            return st.Rt, _as_linearization(st), decrement[:, 0] if tiny else None
+        _retract(prob, st, sol, -1.0, new)
+        _linearize_into(prob, new)
+        accept = (new.cost <= st.cost * (1 + 1e-12)) & (new.minz > 0) & active  # NaN: no
+        # the damping after the step: accepted 10x smaller, rejected 10x larger (at least
+        # 1e-6); samples that are not active keep their state (a sample never depends on
+        # others)
+        torch.mul(st.lam, 0.1, out=new.lam)
+        torch.where(active, (st.lam * 10).clamp_min_(1e-6), st.lam, out=st.lam)
+        torch.where(accept[:, None], new.buf, st.buf, out=st.buf)
+        alive = alive & (st.lam <= 1e12)
+    return st.Rt, _as_linearization(st), None
 
 
 def check_correspondences(
