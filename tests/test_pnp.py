@@ -11,8 +11,11 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import diffreg_ops as dro
+from diffreg_ops import pnp as pnp_module
 from diffreg_ops._pnp_init import _horn_rotation, initial_pose, is_finite, nearest_rotation
 from diffreg_ops.pnp import (
+    _geometry,
+    _geometry_at,
     _is_stationary,
     _levenberg_marquardt,
     _linearize,
@@ -178,11 +181,56 @@ def test_solver_decrement_reuse_agrees_with_a_fresh_solve(case: str) -> None:
     x, uv, K, _, _ = make_problem(B=8, N=50, seed=7, **CASES[case])
     xT, uvT, Kb = x.mT.contiguous(), uv.mT.contiguous(), K.expand(8, 3, 3)
     R0, t0 = initial_pose(xT, uvT, Kb, None)
-    _, lin, dec = _levenberg_marquardt(xT, uvT, Kb, None, R0, t0, 50, 4)
+    _, lin, dec, _ = _levenberg_marquardt(xT, uvT, Kb, None, R0, t0, 50, 4)
     assert dec is not None  # these problems all end with tiny damping
     fresh = _is_stationary(lin, 50, rtol=1e-8, atol=1e-16)
     reused = _is_stationary(lin, 50, rtol=1e-8, atol=1e-16, decrement=dec)
     assert torch.equal(fresh, reused) and bool(fresh.all())
+
+
+@pytest.mark.parametrize("case", list(CASES))
+def test_solver_rows_are_the_geometry_at_its_solution(case: str) -> None:
+    # with unit weights the solver hands back its last per-point rows where they are at the
+    # returned pose; the backward's geometry from them equals the one computed afresh
+    x, uv, K, _, _ = make_problem(B=8, N=50, seed=7, **CASES[case])
+    xT, uvT, Kb = x.mT.contiguous(), uv.mT.contiguous(), K.expand(8, 3, 3)
+    R0, t0 = initial_pose(xT, uvT, Kb, None)
+    Rt, _, _, rows = _levenberg_marquardt(xT, uvT, Kb, None, R0, t0, 50, 4)
+    assert rows is not None
+    got = _geometry_at(rows[:, :4], Kb, r=rows[:, 9:])
+    ref = _geometry(xT, uvT, Kb, Rt[..., :3], Rt[..., 3])
+    for name in ("left", "r", "e", "p"):
+        torch.testing.assert_close(getattr(got, name), getattr(ref, name), rtol=1e-12, atol=1e-9)
+    w = torch.ones(8, 50, dtype=F64)  # weighted rows carry sqrt(w): not handed back
+    assert _levenberg_marquardt(xT, uvT, Kb, w, R0, t0, 50, 4)[3] is None
+
+
+def test_backward_from_the_solver_rows_equals_the_recomputed_one(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    x, uv, K, _, _ = make_problem(B=4, N=30, noise=1.0, seed=3)
+
+    def grads() -> list[torch.Tensor]:
+        ins = [x.clone().requires_grad_(), uv.clone().requires_grad_(), K.clone().requires_grad_()]
+        sol = dro.bpnp(*ins)
+        (sol.R.sum() + sol.t.sum() + sol.rvec.sum() + sol.cost.sum()).backward()
+        return [a.grad for a in ins]
+
+    handed: list[bool] = []
+    rows_at_pose = pnp_module._rows_at_pose
+
+    def spy(*args: object) -> torch.Tensor | None:
+        rows = rows_at_pose(*args)  # type: ignore[arg-type]
+        handed.append(rows is not None)
+        return rows
+
+    monkeypatch.setattr(pnp_module, "_rows_at_pose", spy)
+    reused = grads()
+    assert handed == [True]  # the backward started from the solver's rows
+    monkeypatch.setattr(pnp_module, "_rows_at_pose", lambda *args: None)
+    recomputed = grads()
+    for a, b in zip(reused, recomputed, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-12)
 
 
 def test_well_conditioned_is_the_scaled_eigenvalue_test() -> None:

@@ -190,36 +190,37 @@ def _dlt(
     x: torch.Tensor, m: torch.Tensor, w: torch.Tensor | None, fast: bool = False
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """DLT pose, and the (unnormalised) second moments of the centred points (B, 3, 3)."""
-    c, wsum = _weighted_centre(x, w)
-    # moments of the centred points X = (x - c, 1); the scale normalisation (X[:3] / s,
-    # with s the RMS distance to the centre) is applied to the moments: G <- D G D
+    c, _ = _weighted_centre(x, w)
+    # moments of the centred points X = (x - c, 1)
     B, _, N = x.shape
     Y = x.new_empty(B, 12, N)
     torch.sub(x, c[:, :, None], out=Y[:, :3])
     Y[:, 3] = 1.0
     G = _moments(Y[:, :4], m, w, Y)
-    cov = G[:, :3, :3]
-    s = (torch.diagonal(cov, dim1=-2, dim2=-1).sum(-1) / wsum).sqrt().clamp_min(1e-300)
-    d = torch.ones_like(G[:, 0])
-    d.view(-1, 3, 4)[:, :, :3] = (1.0 / s)[:, None, None]
-    A = _dlt_matrix(G * d[:, :, None] * d[:, None, :], 4)
+    # Jacobi scaling A' = D A D, D = diag(A)^(-1/2), for the conditioning (with the centring
+    # this is what Hartley's normalisation does, for any scene scale): P = D P'
+    A = _dlt_matrix(G, 4)
+    d = torch.diagonal(A, dim1=-2, dim2=-1).clamp_min(torch.finfo(A.dtype).tiny).rsqrt()
+    A = A * d[:, :, None] * d[:, None, :]
     if fast:
-        P = _smallest_eigenvector(A, fast).reshape(-1, 3, 4)
+        P = _smallest_eigenvector(A, fast)
     else:
-        # the scale is fixed by P[2, 3] = 1 instead of |P| = 1 (one 11x11 solve, several
-        # times cheaper than eigh): with centred points P[2, 3] is the depth of the centroid
-        # (times the unknown scale), never 0 for a scene in front of the camera
-        sol, info = torch.linalg.solve_ex(A[:, :11, :11], -A[:, :11, 11:])
-        P = torch.cat([sol[..., 0], torch.ones_like(sol[:, :1, 0])], -1).reshape(-1, 3, 4)
+        # the scale is fixed by P'[2, 3] = 1 instead of |P'| = 1 (one 11x11 Cholesky solve,
+        # several times cheaper than eigh): with centred points P[2, 3] is the depth of the
+        # centroid (times the unknown scale), never 0 for a scene in front of the camera
+        L, info = torch.linalg.cholesky_ex(A[:, :11, :11])
+        sol = torch.cholesky_solve(-A[:, :11, 11:], L)
+        P = torch.cat([sol[..., 0], torch.ones_like(sol[:, :1, 0])], -1)
         ok = (info == 0) & is_finite(sol.sum((1, 2)))
         if not bool(ok.all()):  # singular (degenerate) samples: the eigenvector instead
-            P = torch.where(ok[:, None, None], P, _smallest_eigenvector(A).reshape(-1, 3, 4))
+            P = torch.where(ok[:, None], P, _smallest_eigenvector(A))
+    P = (P * d).view(-1, 3, 4)
     det = _det3(P[..., :3])
-    P = P * torch.where(det < 0, -1.0, 1.0).to(P.dtype)[:, None, None]
+    P = torch.where(det[:, None, None] < 0, -P, P)
     R = nearest_rotation(P[..., :3])
     lam = det.abs().clamp_min(1e-300).pow(1.0 / 3.0)
-    t = s[:, None] * P[..., 3] / lam[:, None] - (R @ c[..., None])[..., 0]
-    return R, t, cov
+    t = torch.baddbmm(P[..., 3:] / lam[:, None, None], R, c[..., None], alpha=-1.0)[..., 0]
+    return R, t, G[:, :3, :3]
 
 
 def _homography(
@@ -287,8 +288,7 @@ def initial_pose(
         (R (B, 3, 3), t (B, 3)), finite for every sample.
     """
     # normalised image coordinates m = K^-1 (u, v, 1) (K upper triangular, K[2, 2] = 1)
-    Kinv = torch.linalg.inv_ex(K)[0]
-    m = torch.baddbmm(Kinv[:, :2, 2:], Kinv[:, :2, :2], uv)
+    m = torch.linalg.solve_triangular(K[:, :2, :2], uv - K[:, :2, 2:], upper=True)
     eye = torch.eye(3, dtype=x.dtype, device=x.device)
     R_dlt, t_dlt, cov = _dlt(x, m, w, fast)
     candidates = [(R_dlt, t_dlt)]

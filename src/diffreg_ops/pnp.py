@@ -133,7 +133,6 @@ def _as_linearization(st: _State) -> _Linearization:
 class _Geometry(NamedTuple):
     # points are laid out last, (B, k, N), so elementwise work vectorises along N; the
     # rows come as views too (every indexing op costs a dispatch)
-    X: torch.Tensor  # (B, 3, N) camera-frame points
     inv_z: torch.Tensor  # (B, N), 1/|Z| (clamped; the callers check cheirality)
     iz_col: torch.Tensor  # (B, 1, N) the same
     n: torch.Tensor  # (B, 3, N) (X/Z, Y/Z, 1)
@@ -146,8 +145,8 @@ class _Geometry(NamedTuple):
     r: torch.Tensor  # (B, 2, N) residual (u, v) - (u, v)_obs
     p: torch.Tensor  # (B, 3, N) Z (d pi / dX)^T r = (fx r_u, s r_u + fy r_v, -(e . r))
     p_rows: tuple[torch.Tensor, torch.Tensor, torch.Tensor]  # its rows, (B, N) each
-    # the buffers n, inv_z and p live in (for _second_order_terms, which fills the rest)
     left: torch.Tensor  # (B, 4, N) (x_n, y_n, 1, 1/|Z|)
+    # the buffer p lives in (for _second_order_terms, which fills the rest)
     right: torch.Tensor  # (B, 9, N) (n x p, p / |Z|, p)
     cross_rows: tuple[torch.Tensor, torch.Tensor, torch.Tensor]  # rows 0-2 of `right`
     pz: torch.Tensor  # (B, 3, N) rows 3-5 of `right`
@@ -168,24 +167,38 @@ def _geometry(
     torch.abs(X[:, 2:], out=iz_col).clamp_min_(1e-12).reciprocal_()
     one.fill_(1.0)
     torch.mul(X[:, :2], iz_col, out=n_xy)
+    return _geometry_at(left, K, uv_obs=uv_obs)
+
+
+def _geometry_at(
+    left: torch.Tensor,
+    K: torch.Tensor,
+    r: torch.Tensor | None = None,
+    uv_obs: torch.Tensor | None = None,
+) -> _Geometry:
+    """The geometry from ``left = (x_n, y_n, 1, 1/|Z|)`` (B, 4, N) and the residual ``r``
+    (B, 2, N), or with ``r`` None the pixels ``uv_obs`` (B, 2, N) it is computed from."""
+    B, _, N = left.shape
+    n_xy, iz_col = left[:, :2], left[:, 3:]
     xn, yn, _, inv_z = left.unbind(1)
     # (elementwise, not bmm: small-matrix bmm is slow, worse with out=)
     K2 = K[:, :2, :2].triu()  # (the model reads fx, s, fy, cx, cy of K, nothing else)
     fx, s, _, fy = K2.reshape(B, 4).split(1, 1)
-    e = x.new_empty(B, 2, N)
+    e = left.new_empty(B, 2, N)
     eu, ev = e.unbind(1)
     torch.mul(xn, fx, out=eu).addcmul_(yn, s)
     torch.mul(yn, fy, out=ev)
-    r = torch.sub(e, uv_obs).add_(K[:, :2, 2:])
+    if r is None:
+        assert uv_obs is not None
+        r = torch.sub(e, uv_obs).add_(K[:, :2, 2:])
     ru, rv = r.unbind(1)
-    right = x.new_empty(B, 9, N)
+    right = left.new_empty(B, 9, N)
     cross, pz, p = right.split(3, 1)
     p0, p1, p2 = p.unbind(1)
     torch.mul(ru, fx, out=p0)
     torch.mul(rv, fy, out=p1).addcmul_(ru, s)
     torch.mul(eu, ru, out=p2).addcmul_(ev, rv).neg_()
     return _Geometry(
-        X,
         inv_z,
         iz_col,
         left[:, :3],
@@ -256,7 +269,12 @@ def _lift(w: torch.Tensor) -> torch.Tensor:
 # phi and the residual) scaled by sqrt(w_i), G = sum_i a_i a_i^T (one bmm over the points)
 # holds Phi = G[:9, :9], q = G[:9, 9:] and the cost G[9, 9] + G[10, 10]; the Hessian
 # C_u Phi C_u^T + C_v Phi C_v^T, the gradient and the cost are then one fixed linear map of
-# G (it depends only on K), applied by one more tiny bmm.
+# G (it depends only on K), applied by one more tiny bmm. The rows are stored in the order
+# _ROW_ORDER, (x_n, y_n, 1, 1/Z) first: with unit weights these four are the `left` rows of
+# _Geometry, so that the backward can start from the solver's last rows.
+_ROW_ORDER = (1, 2, 0, 6, 3, 4, 5, 7, 8, 9, 10)  # stored row k is row _ROW_ORDER[k] above
+
+
 class _Problem(NamedTuple):
     """Per-solve constants of :func:`_linearize` (x (B,3,N), uv (B,2,N)), and the scratch
     buffers with the views into them that every linearisation writes (made once: every
@@ -272,10 +290,10 @@ class _Problem(NamedTuple):
     cv: torch.Tensor  # (B, N) cy - v_obs: r_v = fy y_n + cv
     gmap: torch.Tensor  # (B, 121, 43): G -> (hess (36), grad (6), cost); (121, 43) if K is shared
     lift: torch.Tensor | None  # (B, N) see _lift; None: no zero weights to lift
-    rows: torch.Tensor  # (B, 11, N) scratch for the rows a_i
+    rows: torch.Tensor  # (B, 11, N) scratch for the rows a_i (in the order _ROW_ORDER)
     rows_t: torch.Tensor  # (B, N, 11) its transpose (a view)
     views: tuple[torch.Tensor, ...]  # see _prepare
-    xy: torch.Tensor  # (B, 2, N) (x_n, y_n): rows 1-2 of `rows`, or scratch when weighted
+    xy: torch.Tensor  # (B, 2, N) (x_n, y_n): rows 0-1 of `rows`, or scratch when weighted
     xy_views: tuple[torch.Tensor, ...]  # x_n (B, N), y_n (B, N), x_n (B, 1, N)
     X: torch.Tensor  # (B, 3, N) scratch: camera-frame points
     Z: torch.Tensor  # (B, N) its depth row
@@ -309,6 +327,8 @@ def _moment_map_basis() -> torch.Tensor:
     M[9, 10, 10, 42] = 1.0
     # monomial m is the entry (i, j) of k k^T
     upper = [(0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2), (0, 3), (1, 3), (2, 3), (3, 3)]
+    order = list(_ROW_ORDER)
+    M = M[:, order][:, :, order]  # in the stored order of the rows
     out = torch.zeros(4, 4, 11 * 11 * 43, dtype=torch.float64)
     for m, (i, j) in enumerate(upper):
         out[i, j] = M[m].reshape(-1)
@@ -325,22 +345,27 @@ def _moment_map(K: torch.Tensor) -> torch.Tensor:
 
 
 def _prepare(
-    x: torch.Tensor, uv: torch.Tensor, K: torch.Tensor, w: torch.Tensor | None
+    x: torch.Tensor,
+    uv: torch.Tensor,
+    K: torch.Tensor,
+    w: torch.Tensor | None,
+    rows: torch.Tensor | None = None,
 ) -> _Problem:
+    """``rows``: an optional (B, 11, N) buffer for the rows (else one is made)."""
     B, _, N = x.shape
     cu, cv = (K[:, :2, 2:] - uv).unbind(1)
-    a = x.new_empty(B, 11, N)
+    a = x.new_empty(B, 11, N) if rows is None else rows
     if w is None:
         sw = sw_col = lift = zlift = None
-        a[:, 0] = 1.0
-        xy = a[:, 1:3]
-        iz = a[:, 6]
+        a[:, 2] = 1.0
+        xy = a[:, :2]
+        iz = a[:, 3]
     else:
         sw = w.sqrt()
         sw_col = sw[:, None]
         lift = _lift(w)
         zlift = torch.empty_like(w)
-        a[:, 0] = sw
+        a[:, 2] = sw
         xy = x.new_empty(B, 2, N)
         iz = torch.empty_like(w)
     fx, fy, s = K[:, 0, 0, None], K[:, 1, 1, None], K[:, 0, 1, None]
@@ -350,10 +375,10 @@ def _prepare(
     G = x.new_empty(B, 11, 11)
     X = x.new_empty(B, 3, N)
     # views: 1/|Z| slot, (x_n, y_n) slot, r_u, r_v, (r_u, r_v), (x_n^2, x_n y_n), y_n^2,
-    # (x_n/Z, y_n/Z), row 2 (y_n, times sqrt(w))
+    # (x_n/Z, y_n/Z), row 1 (y_n, times sqrt(w))
     row = a.unbind(1)
-    _, xy_slot, sq, _, _, z_slot, r = a.split([1, 2, 2, 1, 1, 2, 2], 1)
-    views = (row[6], xy_slot, row[9], row[10], r, sq, row[5], z_slot, row[2])
+    xy_slot, _, _, sq, _, z_slot, r = a.split([2, 1, 1, 2, 1, 2, 2], 1)
+    views = (row[3], xy_slot, row[9], row[10], r, sq, row[6], z_slot, row[1])
     xy_views = (*xy.unbind(1), xy[:, :1])
     return _Problem(
         x,
@@ -474,7 +499,7 @@ def _second_order_terms(K: torch.Tensor, w: torch.Tensor | None, g: _Geometry) -
     the rows ``(Y, -X, 1) / Z``-weighted sums of ``[n x p; p/Z]`` and the moments
     ``sum 2 w p n^T`` all come from one bmm of ``(x_n, y_n, 1, 1/Z)`` against
     ``[n x p; p/Z; p]``."""
-    B = g.X.shape[0]
+    B = g.left.shape[0]
     xn, yn = g.xn, g.yn
     p0, p1, p2 = g.p_rows
     c0, c1, c2 = g.cross_rows
@@ -547,7 +572,7 @@ def _stationarity_vjp(
     """
     g = _geometry(x, uv_obs, K, R, t) if geometry is None else geometry
     p = g.p
-    B, _, N = g.X.shape
+    B, _, N = g.left.shape
     Awt = (v @ _HAT_T.to(v)).view(B, 3, 4)  # [hat(v_w) | v_t]
     b = torch.bmm(Awt, g.left)  # (v_w x X + v_t) / Z = v_w x n + v_t / Z
     bxy, bz = b.split([2, 1], 1)
@@ -559,7 +584,7 @@ def _stationarity_vjp(
     # -2 straight into the (B, N, 2) layout of that gradient (one bmm, no extra pass)
     direct_uv = points_first and w is None and gc is None and needs[1]
     if direct_uv:
-        q_pf = g.X.new_empty(B, N, 2) if out is None else out[1]
+        q_pf = g.left.new_empty(B, N, 2) if out is None else out[1]
         grad_uv = torch.bmm(d.mT, -2.0 * g.K2.mT, out=q_pf)
     q = None if direct_uv and not needs[2] else g.K2 @ d
     if needs[3] and w is not None and q is not None:
@@ -764,14 +789,17 @@ def _levenberg_marquardt(
     t: torch.Tensor,
     max_iters: int,
     polish_iters: int,
-) -> tuple[torch.Tensor, _Linearization, torch.Tensor | None]:
-    """The solver; returns the pose as [R | t] (B, 3, 4), its linearisation, and the
-    Newton decrement there (B,) when the loop stopped with every sample's damping tiny
-    (else None: the caller computes it).
+    rows: torch.Tensor | None = None,
+) -> tuple[torch.Tensor, _Linearization, torch.Tensor | None, torch.Tensor | None]:
+    """The solver; returns the pose as [R | t] (B, 3, 4), its linearisation, the Newton
+    decrement there (B,) when the loop stopped with every sample's damping tiny (else None:
+    the caller computes it), and, with unit weights, the (B, 11, N) rows of
+    :func:`_linearize_into` when they hold every sample's values at the returned pose
+    (else None). ``rows``: an optional buffer for them.
 
     Every line below is a batched op on tiny tensors, so the loop is written for few ops:
     they, not the arithmetic, are the cost at moderate N."""
-    prob = _prepare(x, uv, K, w)
+    prob = _prepare(x, uv, K, w, rows)
     # the current state, and the trial state of a step (see _State)
     st, new = _state(x), _state(x)
     st.R.copy_(R)
@@ -790,6 +818,7 @@ def _levenberg_marquardt(
         else wsum[:, None] * x.new_tensor([1e-18, 1e-24])
     )
     eye = torch.eye(6, dtype=x.dtype, device=x.device)
+    stepped = False  # the rows were last written at new.Rt (else at st.Rt)
     for _ in range(max_iters + polish_iters):
         damp = st.diag.clamp_min(1e-12 * st.diag.amax(-1, keepdim=True)).mul_(st.lam_col)
         # (H + lam D) s = g: the step is -s; a singular system gives inf/NaN, zeroed
@@ -807,8 +836,13 @@ def _levenberg_marquardt(
             # (`converged` requires that) it is then at most 1e4 times smaller, which the
             # looser stationarity test of `converged` absorbs
             tiny = not bool((damp > 1e-6 * st.diag).any())
-            return st.Rt, _as_linearization(st), decrement[:, 0] if tiny else None
+            rows_out = _rows_at_pose(prob, st, new, stepped)
+            return st.Rt, _as_linearization(st), decrement[:, 0] if tiny else None, rows_out
+        # (samples that are not active take no step: their trial pose is their pose, so
+        # the rows stay theirs)
+        sol.mul_(active[:, None, None])
         _retract(prob, st, sol, -1.0, new)
+        stepped = True
         _linearize_into(prob, new)
         accept = (new.cost <= st.cost * (1 + 1e-12)) & (new.minz > 0) & active  # NaN: no
         # the damping after the step: accepted 10x smaller, rejected 10x larger (at least
@@ -818,7 +852,16 @@ def _levenberg_marquardt(
         torch.where(active, (st.lam * 10).clamp_min_(1e-6), st.lam, out=st.lam)
         torch.where(accept[:, None], new.buf, st.buf, out=st.buf)
         alive = alive & (st.lam <= 1e12)
-    return st.Rt, _as_linearization(st), None
+    return st.Rt, _as_linearization(st), None, _rows_at_pose(prob, st, new, stepped)
+
+
+def _rows_at_pose(p: _Problem, st: _State, new: _State, stepped: bool) -> torch.Tensor | None:
+    """``p.rows`` where they hold every sample's (unweighted) values at ``st.Rt``: the last
+    linearisation was at ``st.Rt`` or at a trial pose equal to it, for every sample (a
+    rejected step leaves them at the trial; a NaN pose compares unequal)."""
+    if p.sw is not None or (stepped and not torch.equal(new.Rt, st.Rt)):
+        return None
+    return p.rows
 
 
 def check_correspondences(
@@ -860,9 +903,13 @@ class _BPnPFunction(torch.autograd.Function):
     ) -> tuple[torch.Tensor, ...]:
         # (inference mode: the solver's hundreds of small ops dispatch faster; its outputs
         # are cloned out of it, so that autograd may save them)
+        B, _, N = xT.shape
+        # the solver's rows, which the backward starts from where they are at the solution
+        # (made here, outside inference mode, so that autograd may save them)
+        rows = xT.new_empty(B, 11, N) if w is None else None
         with torch.inference_mode():
-            Rt, lin, decrement = _levenberg_marquardt(
-                xT, uvT, K, w, R0, t0, max_iters, polish_iters
+            Rt, lin, decrement, fresh = _levenberg_marquardt(
+                xT, uvT, K, w, R0, t0, max_iters, polish_iters, rows
             )
             n_or_w = xT.shape[-1] if w is None else w
             stationary = _is_stationary(lin, n_or_w, rtol=1e-8, atol=1e-16, decrement=decrement)
@@ -875,16 +922,17 @@ class _BPnPFunction(torch.autograd.Function):
             R, t = Rt[..., :3], Rt[..., 3]
             cost = torch.where(finite, lin.cost, float("inf"))
             out = (R, t, _rotation_log(R), cost, converged, lin.hess)
-        return tuple(a.clone() for a in out)
+        out = tuple(a.clone() for a in out)
+        return *out, xT.new_empty(0) if fresh is None or rows is None else rows
 
     @staticmethod
     def setup_context(ctx: Any, inputs: tuple, output: tuple) -> None:
         _, _, K, w, _, _, xT, uvT, _, _, hessian = inputs
-        R, t, rvec, _, converged, hess_gn = output
+        R, t, rvec, _, converged, hess_gn, rows = output
         ctx.hessian = hessian
-        ctx.mark_non_differentiable(converged, hess_gn)
+        ctx.mark_non_differentiable(converged, hess_gn, rows)
         ctx.set_materialize_grads(False)
-        ctx.save_for_backward(xT, uvT, K, w, R, t, rvec, converged, hess_gn)
+        ctx.save_for_backward(xT, uvT, K, w, R, t, rvec, converged, hess_gn, rows)
 
     @staticmethod
     @once_differentiable
@@ -896,8 +944,9 @@ class _BPnPFunction(torch.autograd.Function):
         grad_cost: torch.Tensor | None,
         _grad_conv: Any,
         _grad_hess: Any,
+        _grad_rows: Any,
     ) -> tuple:
-        x, uv, K, w, R, t, rvec, converged, hess_gn = ctx.saved_tensors
+        x, uv, K, w, R, t, rvec, converged, hess_gn, rows = ctx.saved_tensors
         n_x, n_uv, n_K, n_w = (bool(n) for n in ctx.needs_input_grad[:4])
         needs = (n_x, n_uv, n_K, n_w)
         # (inference mode: faster dispatch of the ~150 small ops; the gradients wrt the
@@ -905,7 +954,10 @@ class _BPnPFunction(torch.autograd.Function):
         B, _, N = x.shape
         out = (x.new_empty(B, N, 3), x.new_empty(B, N, 2))
         with torch.inference_mode():
-            geo = _geometry(x, uv, K, R, t)
+            if rows.numel() == 0:
+                geo = _geometry(x, uv, K, R, t)
+            else:  # the solver's rows at the solution: (x_n, y_n, 1, 1/|Z|) first, r last
+                geo = _geometry_at(rows[:, :4], K, r=rows[:, 9:])
             if grad_R is None and grad_t is None and grad_rvec is None:
                 v = torch.zeros_like(t).repeat(1, 2)
             else:
@@ -1067,7 +1119,7 @@ def bpnp(
             t0 = torch.where(ok[:, None], t0, torch.zeros_like(t0))
 
     # the cost at the solution comes out of the solver, differentiable (envelope theorem)
-    R, t, rvec, cost, converged, _ = _BPnPFunction.apply(
+    R, t, rvec, cost, converged, _, _ = _BPnPFunction.apply(
         x, uv, Kd, w, R0, t0, xT, uvT, max_iters, polish_iters, hessian
     )
     if not all_valid:
