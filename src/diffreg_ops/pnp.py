@@ -922,8 +922,8 @@ class _BPnPFunction(torch.autograd.Function):
             R, t = Rt[..., :3], Rt[..., 3]
             cost = torch.where(finite, lin.cost, float("inf"))
             out = (R, t, _rotation_log(R), cost, converged, lin.hess)
-        out = tuple(a.clone() for a in out)
-        return *out, xT.new_empty(0) if fresh is None or rows is None else rows
+        saved_rows = xT.new_empty(0) if fresh is None or rows is None else rows
+        return (*(a.clone() for a in out), saved_rows)
 
     @staticmethod
     def setup_context(ctx: Any, inputs: tuple, output: tuple) -> None:
