@@ -104,38 +104,31 @@ def _weighted_centre(
     return (x * w[:, None, :]).sum(-1) / wsum[:, None], wsum
 
 
-def _dlt_matrix_index(k: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Gather indices and signs into the flattened moments (with a trailing zero slot):
-    ``A = sign * G[idx1] + G[idx2]``, see :func:`_dlt_matrix`."""
+def _dlt_matrix_map(k: int) -> torch.Tensor:
+    """(9k^2, 9k^2): the flattened DLT normal matrix of :func:`_dlt_matrix` as a linear map
+    of the flattened moments (entries 0 and +-1: each output sums at most two moments)."""
     n = 3 * k
-    zero = n * n
-    idx1 = torch.full((n, n), zero, dtype=torch.long)
-    idx2 = torch.full((n, n), zero, dtype=torch.long)
-    sign = torch.ones(n, n, dtype=torch.float64)
+    M = torch.zeros(n, n, n, n, dtype=torch.float64)  # [moment i, j; output a, b]
     for i in range(k):
         for j in range(k):
             for bi, bj, gi, gj, sg in [
                 (0, 0, 0, 0, 1), (1, 1, 0, 0, 1),  # S
                 (0, 2, 0, 1, -1), (1, 2, 0, 2, -1),  # -S_x, -S_y
                 (2, 0, 1, 0, -1), (2, 1, 2, 0, -1),  # -S_x^T, -S_y^T
-                (2, 2, 1, 1, 1),  # S_xx (+ S_yy below)
+                (2, 2, 1, 1, 1), (2, 2, 2, 2, 1),  # S_xx + S_yy
             ]:  # fmt: skip
-                idx1[bi * k + i, bj * k + j] = (gi * k + i) * n + gj * k + j
-                sign[bi * k + i, bj * k + j] = sg
-            idx2[2 * k + i, 2 * k + j] = (2 * k + i) * n + 2 * k + j
-    return idx1.flatten(), idx2.flatten(), sign.flatten()
+                M[gi * k + i, gj * k + j, bi * k + i, bj * k + j] += sg
+    return M.reshape(n * n, n * n)
 
 
-_DLT_INDEX = {k: _dlt_matrix_index(k) for k in (3, 4)}
+_DLT_MAP = {k: _dlt_matrix_map(k) for k in (3, 4)}
 
 
 def _dlt_matrix(G: torch.Tensor, k: int) -> torch.Tensor:
     """The DLT normal matrix ``[[S, 0, -S_x], [0, S, -S_y], [-S_x, -S_y, S_xx + S_yy]]``
-    from the moments ``G`` (B, 3k, 3k) of the rows ``(X, m_x X, m_y X)`` (two gathers)."""
-    B, n = G.shape[0], 3 * k
-    idx1, idx2, sign = (a.to(G.device) for a in _DLT_INDEX[k])
-    Gf = torch.cat([G.reshape(B, n * n), G.new_zeros(B, 1)], -1)
-    return torch.addcmul(Gf[:, idx2], Gf[:, idx1], sign.to(G.dtype)).view(B, n, n)
+    from the moments ``G`` (B, 3k, 3k) of the rows ``(X, m_x X, m_y X)`` (one mm)."""
+    n = 3 * k
+    return (G.reshape(-1, n * n) @ _DLT_MAP[k].to(G)).view(-1, n, n)
 
 
 def _moments(
@@ -288,7 +281,8 @@ def initial_pose(
         (R (B, 3, 3), t (B, 3)), finite for every sample.
     """
     # normalised image coordinates m = K^-1 (u, v, 1) (K upper triangular, K[2, 2] = 1)
-    m = torch.linalg.solve_triangular(K[:, :2, :2], uv - K[:, :2, 2:], upper=True)
+    Kinv = torch.linalg.inv_ex(K)[0]
+    m = torch.baddbmm(Kinv[:, :2, 2:], Kinv[:, :2, :2], uv)
     eye = torch.eye(3, dtype=x.dtype, device=x.device)
     R_dlt, t_dlt, cov = _dlt(x, m, w, fast)
     candidates = [(R_dlt, t_dlt)]
