@@ -690,29 +690,32 @@ def _vee_trace_basis() -> torch.Tensor:
 _VEE_TRACE = _vee_trace_basis()
 
 
+# (0.5 vee(R - R^T), cos(angle)) = R.flatten(1) @ _HALF_VEE_TRACE + _COS_BIAS
+_HALF_VEE_TRACE = 0.5 * _VEE_TRACE
+_COS_BIAS = torch.tensor([0.0, 0.0, 0.0, -0.5], dtype=torch.float64)
+
+
 def _rotation_log(R: torch.Tensor) -> torch.Tensor:
     """:func:`~diffreg_ops.matrix_to_axis_angle` of (B, 3, 3) rotations, without autograd,
     in a few ops: ``angle / (2 sin(angle)) vee(R - R^T)``, and for the samples whose angle
     exceeds 2 pi / 3 the axis from the symmetric part (that function's near-pi regime, with
     its sign convention at pi)."""
-    vt = R.flatten(1) @ _VEE_TRACE.to(R)
-    v = vt[:, :3]  # vee(R - R^T) = 2 sin(angle) axis
-    cos = 0.5 * (vt[:, 3] - 1.0)
-    sin = 0.5 * torch.linalg.vector_norm(v, dim=-1)
+    hv_cos = torch.addmm(_COS_BIAS.to(R), R.flatten(1), _HALF_VEE_TRACE.to(R))
+    hv, cos = hv_cos.split([3, 1], 1)  # vee(R - R^T) / 2 = sin(angle) axis, and cos(angle)
+    sin = torch.linalg.vector_norm(hv, dim=-1, keepdim=True)
     angle = torch.atan2(sin, cos)  # accurate over [0, pi]
-    # angle / sin(angle): 1 at angle 0
-    rvec = (0.5 * torch.where(sin > 0, angle / sin, 1.0))[:, None] * v
-    near_pi = cos < -0.5
+    rvec = torch.where(sin > 0, angle / sin, 1.0) * hv  # (angle / sin(angle): 1 at angle 0)
+    near_pi = cos[:, 0] < -0.5
     if not bool(near_pi.any()):
         return rvec
     # (R + R^T) / 2 - cos I = (1 - cos) axis axis^T: its column with the largest diagonal,
     # signed to agree with vee(R - R^T) (which vanishes at pi)
     M = 0.5 * (R + R.transpose(1, 2))
     diag = M.diagonal(dim1=1, dim2=2)
-    diag.sub_(cos[:, None])
+    diag.sub_(cos)
     col = torch.take_along_dim(M, diag.argmax(-1)[:, None, None].expand(-1, 3, 1), 2)[..., 0]
-    signed = torch.where((col * v).sum(-1) < 0, -angle, angle)
-    rvec_pi = col * (signed[:, None] / torch.linalg.vector_norm(col, dim=-1, keepdim=True))
+    signed = torch.where((col * hv).sum(-1, keepdim=True) < 0, -angle, angle)
+    rvec_pi = col * (signed / torch.linalg.vector_norm(col, dim=-1, keepdim=True))
     return torch.where(near_pi[:, None], rvec_pi, rvec)
 
 
@@ -739,15 +742,15 @@ def _solve(A: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
 
 
 def _well_conditioned(H: torch.Tensor, tol: float = 1e-10) -> torch.Tensor:
-    """The smallest eigenvalue of the Jacobi-scaled ``H`` exceeds ``tol``: a Cholesky
-    factorisation of ``H_s - tol I`` exists (cheaper than ``eigvalsh``)."""
-    d = torch.diagonal(H, dim1=-2, dim2=-1).clamp_min(torch.finfo(H.dtype).tiny).rsqrt()
-    Hs = H * (d[:, :, None] * d[:, None, :])
-    Hs.diagonal(dim1=-2, dim2=-1).sub_(tol)
+    """The smallest eigenvalue of the Jacobi-scaled ``H`` exceeds ``tol``: by congruence with
+    ``D^(1/2)`` (``D = diag H``), ``D^(-1/2) H D^(-1/2) - tol I`` is positive definite iff
+    ``H - tol D`` is, i.e. iff its Cholesky factorisation exists (cheaper than ``eigvalsh``;
+    a zero diagonal entry of the PSD ``H`` has a zero row, which fails it)."""
     # (a NaN or inf entry fails the factorisation: H is symmetric, so the entry is also
     # in the lower triangle, every entry of which enters a pivot, and LAPACK's potrf stops
-    # at a NaN pivot)
-    return torch.linalg.cholesky_ex(Hs)[1] == 0
+    # at a NaN pivot; an inf diagonal entry gives inf - inf there)
+    D = torch.diag_embed(torch.diagonal(H, dim1=-2, dim2=-1))
+    return torch.linalg.cholesky_ex(torch.add(H, D, alpha=-tol))[1] == 0
 
 
 def _newton_decrement(lin: _Linearization) -> torch.Tensor:
