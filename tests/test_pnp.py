@@ -16,6 +16,7 @@ from diffreg_ops._pnp_init import _horn_rotation, initial_pose, is_finite, neare
 from diffreg_ops.pnp import (
     _geometry,
     _geometry_at,
+    _homogeneous,
     _is_stationary,
     _levenberg_marquardt,
     _linearize,
@@ -181,7 +182,7 @@ def test_solver_decrement_reuse_agrees_with_a_fresh_solve(case: str) -> None:
     x, uv, K, _, _ = make_problem(B=8, N=50, seed=7, **CASES[case])
     xT, uvT, Kb = x.mT.contiguous(), uv.mT.contiguous(), K.expand(8, 3, 3)
     R0, t0 = initial_pose(xT, uvT, Kb, None)
-    _, lin, dec, _ = _levenberg_marquardt(xT, uvT, Kb, None, R0, t0, 50, 4)
+    _, lin, dec, _ = _levenberg_marquardt(_homogeneous(xT), uvT, Kb, None, R0, t0, 50, 4)
     assert dec is not None  # these problems all end with tiny damping
     fresh = _is_stationary(lin, 50, rtol=1e-8, atol=1e-16)
     reused = _is_stationary(lin, 50, rtol=1e-8, atol=1e-16, decrement=dec)
@@ -195,14 +196,14 @@ def test_solver_rows_are_the_geometry_at_its_solution(case: str) -> None:
     x, uv, K, _, _ = make_problem(B=8, N=50, seed=7, **CASES[case])
     xT, uvT, Kb = x.mT.contiguous(), uv.mT.contiguous(), K.expand(8, 3, 3)
     R0, t0 = initial_pose(xT, uvT, Kb, None)
-    Rt, _, _, rows = _levenberg_marquardt(xT, uvT, Kb, None, R0, t0, 50, 4)
+    Rt, _, _, rows = _levenberg_marquardt(_homogeneous(xT), uvT, Kb, None, R0, t0, 50, 4)
     assert rows is not None
     got = _geometry_at(rows[:, :4], Kb, r=rows[:, 9:])
     ref = _geometry(xT, uvT, Kb, Rt[..., :3], Rt[..., 3])
     for name in ("left", "r", "e", "p"):
         torch.testing.assert_close(getattr(got, name), getattr(ref, name), rtol=1e-12, atol=1e-9)
     w = torch.ones(8, 50, dtype=F64)  # weighted rows carry sqrt(w): not handed back
-    assert _levenberg_marquardt(xT, uvT, Kb, w, R0, t0, 50, 4)[3] is None
+    assert _levenberg_marquardt(_homogeneous(xT), uvT, Kb, w, R0, t0, 50, 4)[3] is None
 
 
 def test_backward_from_the_solver_rows_equals_the_recomputed_one(

@@ -269,6 +269,7 @@ def initial_pose(
     K: torch.Tensor,
     w: torch.Tensor | None,
     fast: bool = False,
+    uv_h: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Closed-form pose for each sample: the better of DLT and plane homography.
 
@@ -276,13 +277,18 @@ def initial_pose(
         x: (B, 3, N) world points. uv: (B, 2, N) pixels. K: (B, 3, 3). w: (B, N) >= 0,
             or None for unit weights.
         fast: null vectors by inverse iteration instead of eigh (for minimal sets).
+        uv_h: optional (B, 3, N) homogeneous pixels ``(u, v, 1)``, if the caller has them
+            (one matrix product then maps them to normalised coordinates).
 
     Returns:
         (R (B, 3, 3), t (B, 3)), finite for every sample.
     """
     # normalised image coordinates m = K^-1 (u, v, 1) (K upper triangular, K[2, 2] = 1)
     Kinv = torch.linalg.inv_ex(K)[0]
-    m = torch.baddbmm(Kinv[:, :2, 2:], Kinv[:, :2, :2], uv)
+    if uv_h is None:
+        m = torch.baddbmm(Kinv[:, :2, 2:], Kinv[:, :2, :2], uv)
+    else:
+        m = torch.bmm(Kinv[:, :2], uv_h)
     eye = torch.eye(3, dtype=x.dtype, device=x.device)
     R_dlt, t_dlt, cov = _dlt(x, m, w, fast)
     candidates = [(R_dlt, t_dlt)]

@@ -280,7 +280,7 @@ class _Problem(NamedTuple):
     buffers with the views into them that every linearisation writes (made once: every
     indexing op costs a dispatch)."""
 
-    x: torch.Tensor
+    xh: torch.Tensor  # (B, 4, N) homogeneous points (x, 1)
     sw: torch.Tensor | None  # (B, N) sqrt of the weights; None: unit weights
     sw_col: torch.Tensor | None  # (B, 1, N)
     fx: torch.Tensor  # (B, 1)
@@ -344,14 +344,24 @@ def _moment_map(K: torch.Tensor) -> torch.Tensor:
     return ((k[:, :, None] * k[:, None, :]).view(-1, 16) @ _MOMENT_MAP.to(K)).view(-1, 121, 43)
 
 
+def _homogeneous(x: torch.Tensor) -> torch.Tensor:
+    """(B, k, N) -> (B, k + 1, N): a row of ones appended."""
+    xh = x.new_empty(x.shape[0], x.shape[1] + 1, x.shape[2])
+    xh[:, :-1] = x
+    xh[:, -1] = 1.0
+    return xh
+
+
 def _prepare(
-    x: torch.Tensor,
+    xh: torch.Tensor,
     uv: torch.Tensor,
     K: torch.Tensor,
     w: torch.Tensor | None,
     rows: torch.Tensor | None = None,
 ) -> _Problem:
-    """``rows``: an optional (B, 11, N) buffer for the rows (else one is made)."""
+    """``xh`` (B, 4, N) homogeneous points, ``uv`` (B, 2, N); ``rows``: an optional
+    (B, 11, N) buffer for the rows (else one is made)."""
+    x = xh
     B, _, N = x.shape
     cu, cv = (K[:, :2, 2:] - uv).unbind(1)
     a = x.new_empty(B, 11, N) if rows is None else rows
@@ -381,7 +391,7 @@ def _prepare(
     views = (row[3], xy_slot, row[9], row[10], r, sq, row[6], z_slot, row[1])
     xy_views = (*xy.unbind(1), xy[:, :1])
     return _Problem(
-        x,
+        xh,
         sw,
         sw_col,
         fx,
@@ -424,7 +434,7 @@ def _linearize(
     st = _state(x)
     st.R.copy_(R)
     st.t.copy_(t)
-    _linearize_into(_prepare(x, uv_obs, K, w), st)
+    _linearize_into(_prepare(_homogeneous(x), uv_obs, K, w), st)
     return _as_linearization(st)
 
 
@@ -433,7 +443,7 @@ def _linearize_into(p: _Problem, st: _State) -> None:
     a = p.rows
     v_iz, v_xy, v_ru, v_rv, v_r, v_sq, v_y2, v_z, v_y = p.views
     xn, yn, xn_col = p.xy_views
-    torch.baddbmm(st.t_col, st.R, p.x, out=p.X)
+    torch.bmm(st.Rt, p.xh, out=p.X)  # (homogeneous: no bias pass)
     # (bool-mask ops are several times slower than arithmetic on CPU, so none here: points
     # behind the camera get a finite stand-in depth |Z|; cheirality is checked by minz)
     # (elementwise ops with out= write straight into the rows; small-matrix bmm would not)
@@ -599,20 +609,21 @@ def _stationarity_vjp(
         else:
             grad_uv = qu * (-w2) if isinstance(w2, torch.Tensor) else -w2 * qu
     if needs[0]:
-        G = torch.baddbmm(p * bz, Awt[:, :, :3], p, beta=-1.0, alpha=-1.0)  # -p b_z - v_w x p
+        # -G, accumulated in place (the sign goes on R): v_w x p + p b_z
+        G = torch.bmm(Awt[:, :, :3], p).addcmul_(p, bz)
         if gc is not None:
-            G.addcmul_(p, gc)
-        # + [K_2^T q; -e . q] with K_2^T q = K_2^T K_2 d =: u and e . q = n_xy . u; - p . b
+            G.addcmul_(p, gc, value=-1.0)
+        # - [K_2^T q; -e . q] with K_2^T q = K_2^T K_2 d =: u and e . q = n_xy . u; + p . b
         u = (g.K2.mT @ g.K2) @ d
         Gxy, G2 = G.split([2, 1], 1)
-        Gxy.add_(u)
-        G2.sub_(torch.linalg.vecdot(g.n_xy, u, dim=1)[:, None])
-        G2.sub_(torch.linalg.vecdot(p, b, dim=1)[:, None])
-        if w is None:  # (the factor 2 goes on R)
+        Gxy.sub_(u)
+        G2.add_(torch.linalg.vecdot(g.n_xy, u, dim=1)[:, None])
+        G2.add_(torch.linalg.vecdot(p, b, dim=1)[:, None])
+        if w is None:  # (the factor -2 goes on R)
             G *= g.iz_col
-            R = 2.0 * R
+            R = -2.0 * R
         else:
-            G *= (g.inv_z * (2.0 * w))[:, None]
+            G *= (g.inv_z * (-2.0 * w))[:, None]
         if not points_first:
             grad_x = R.transpose(1, 2) @ G
         elif out is None:
@@ -784,7 +795,7 @@ _POLISH_RTOL, _STOP_RTOL = 1e-10, 1e-14
 
 
 def _levenberg_marquardt(
-    x: torch.Tensor,
+    xh: torch.Tensor,
     uv: torch.Tensor,
     K: torch.Tensor,
     w: torch.Tensor | None,
@@ -794,7 +805,8 @@ def _levenberg_marquardt(
     polish_iters: int,
     rows: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, _Linearization, torch.Tensor | None, torch.Tensor | None]:
-    """The solver; returns the pose as [R | t] (B, 3, 4), its linearisation, the Newton
+    """The solver, on homogeneous points ``xh`` (B, 4, N) and pixels ``uv`` (B, 2, N);
+    returns the pose as [R | t] (B, 3, 4), its linearisation, the Newton
     decrement there (B,) when the loop stopped with every sample's damping tiny (else None:
     the caller computes it), and, with unit weights, the (B, 11, N) rows of
     :func:`_linearize_into` when they hold every sample's values at the returned pose
@@ -802,7 +814,8 @@ def _levenberg_marquardt(
 
     Every line below is a batched op on tiny tensors, so the loop is written for few ops:
     they, not the arithmetic, are the cost at moderate N."""
-    prob = _prepare(x, uv, K, w, rows)
+    x = xh
+    prob = _prepare(xh, uv, K, w, rows)
     # the current state, and the trial state of a step (see _State)
     st, new = _state(x), _state(x)
     st.R.copy_(R)
@@ -884,11 +897,12 @@ def check_correspondences(
 
 
 class _BPnPFunction(torch.autograd.Function):
-    """(x, uv, K, w, R0, t0, xT, uvT) -> (R, t, rvec, cost, converged); backward by the
+    """(x, uv, K, w, R0, t0, xh, uvT) -> (R, t, rvec, cost, converged); backward by the
     implicit function theorem (and, for the cost, the envelope theorem: its pose term
     vanishes at a stationary point). ``x`` (B, N, 3) and ``uv`` (B, N, 2) are the
-    differentiable inputs, ``xT``, ``uvT`` their (detached, contiguous) points-last copies
-    that the solver works on. ``w`` None means unit weights."""
+    differentiable inputs, ``xh`` (B, 4, N) and ``uvT`` (B, 2, N) their detached
+    points-last copies that the solver works on (``xh`` homogeneous, ``(x, 1)``). ``w`` None
+    means unit weights."""
 
     @staticmethod
     def forward(
@@ -898,7 +912,7 @@ class _BPnPFunction(torch.autograd.Function):
         w: torch.Tensor | None,
         R0: torch.Tensor,
         t0: torch.Tensor,
-        xT: torch.Tensor,
+        xh: torch.Tensor,
         uvT: torch.Tensor,
         max_iters: int,
         polish_iters: int,
@@ -906,15 +920,15 @@ class _BPnPFunction(torch.autograd.Function):
     ) -> tuple[torch.Tensor, ...]:
         # (inference mode: the solver's hundreds of small ops dispatch faster; its outputs
         # are cloned out of it, so that autograd may save them)
-        B, _, N = xT.shape
+        B, _, N = xh.shape
         # the solver's rows, which the backward starts from where they are at the solution
         # (made here, outside inference mode, so that autograd may save them)
-        rows = xT.new_empty(B, 11, N) if w is None else None
+        rows = xh.new_empty(B, 11, N) if w is None else None
         with torch.inference_mode():
             Rt, lin, decrement, fresh = _levenberg_marquardt(
-                xT, uvT, K, w, R0, t0, max_iters, polish_iters, rows
+                xh, uvT, K, w, R0, t0, max_iters, polish_iters, rows
             )
-            n_or_w = xT.shape[-1] if w is None else w
+            n_or_w = N if w is None else w
             stationary = _is_stationary(lin, n_or_w, rtol=1e-8, atol=1e-16, decrement=decrement)
             # NaN/inf anywhere in R, t or the cost
             finite = is_finite(Rt.sum((1, 2)) + lin.cost)
@@ -925,17 +939,17 @@ class _BPnPFunction(torch.autograd.Function):
             R, t = Rt[..., :3], Rt[..., 3]
             cost = torch.where(finite, lin.cost, float("inf"))
             out = (R, t, _rotation_log(R), cost, converged, lin.hess)
-        saved_rows = xT.new_empty(0) if fresh is None or rows is None else rows
+        saved_rows = xh.new_empty(0) if fresh is None or rows is None else rows
         return (*(a.clone() for a in out), saved_rows)
 
     @staticmethod
     def setup_context(ctx: Any, inputs: tuple, output: tuple) -> None:
-        _, _, K, w, _, _, xT, uvT, _, _, hessian = inputs
+        _, _, K, w, _, _, xh, uvT, _, _, hessian = inputs
         R, t, rvec, _, converged, hess_gn, rows = output
         ctx.hessian = hessian
         ctx.mark_non_differentiable(converged, hess_gn, rows)
         ctx.set_materialize_grads(False)
-        ctx.save_for_backward(xT, uvT, K, w, R, t, rvec, converged, hess_gn, rows)
+        ctx.save_for_backward(xh, uvT, K, w, R, t, rvec, converged, hess_gn, rows)
 
     @staticmethod
     @once_differentiable
@@ -949,7 +963,8 @@ class _BPnPFunction(torch.autograd.Function):
         _grad_hess: Any,
         _grad_rows: Any,
     ) -> tuple:
-        x, uv, K, w, R, t, rvec, converged, hess_gn, rows = ctx.saved_tensors
+        xh, uv, K, w, R, t, rvec, converged, hess_gn, rows = ctx.saved_tensors
+        x = xh[:, :3]
         n_x, n_uv, n_K, n_w = (bool(n) for n in ctx.needs_input_grad[:4])
         needs = (n_x, n_uv, n_K, n_w)
         # (inference mode: faster dispatch of the ~150 small ops; the gradients wrt the
@@ -1105,12 +1120,14 @@ def bpnp(
         if w is not None:
             w = torch.where(valid[:, None], w, torch.ones_like(w))
     with torch.no_grad():
-        # points-last layout (B, k, N), contiguous, for the solver
-        xT, uvT = x.detach().transpose(1, 2).contiguous(), uv.detach().transpose(1, 2).contiguous()
+        # points-last layout (B, k, N) for the solver, homogeneous (its transforms and
+        # projections are then plain matrix products)
+        xh, uvh = _homogeneous(x.mT), _homogeneous(uv.mT)
+        xT, uvT = xh[:, :3], uvh[:, :2]
         if pose_init is None:
             w_init = None if w is None else w.detach()
             with torch.inference_mode():  # (faster dispatch; the outputs are cloned out)
-                R0, t0 = initial_pose(xT, uvT, Kd.detach(), w_init)
+                R0, t0 = initial_pose(xT, uvT, Kd.detach(), w_init, uv_h=uvh)
             R0, t0 = R0.clone(), t0.clone()
         else:
             R_init, t_init = pose_init
@@ -1123,7 +1140,7 @@ def bpnp(
 
     # the cost at the solution comes out of the solver, differentiable (envelope theorem)
     R, t, rvec, cost, converged, _, _ = _BPnPFunction.apply(
-        x, uv, Kd, w, R0, t0, xT, uvT, max_iters, polish_iters, hessian
+        x, uv, Kd, w, R0, t0, xh, uvT, max_iters, polish_iters, hessian
     )
     if not all_valid:
         converged = converged & valid
