@@ -200,7 +200,7 @@ def test_solver_rows_are_the_geometry_at_its_solution(case: str) -> None:
     assert rows is not None
     got = _geometry_at(rows[:, :4], Kb, r=rows[:, 9:])
     ref = _geometry(xT, uvT, Kb, Rt[..., :3], Rt[..., 3])
-    for name in ("left", "r", "e", "p"):
+    for name in ("left", "r", "p"):
         torch.testing.assert_close(getattr(got, name), getattr(ref, name), rtol=1e-12, atol=1e-9)
     w = torch.ones(8, 50, dtype=F64)  # weighted rows carry sqrt(w): not handed back
     assert _levenberg_marquardt(_homogeneous(xT), uvT, Kb, w, R0, t0, 50, 4)[3] is None

@@ -180,13 +180,18 @@ def _null_vector(
 
 
 def _dlt(
-    x: torch.Tensor, m: torch.Tensor, w: torch.Tensor | None, fast: bool = False
+    x: torch.Tensor,
+    m: torch.Tensor,
+    w: torch.Tensor | None,
+    fast: bool = False,
+    scratch: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """DLT pose, and the (unnormalised) second moments of the centred points (B, 3, 3)."""
+    """DLT pose, and the (unnormalised) second moments of the centred points (B, 3, 3).
+    ``scratch``: an optional (B, 12, N) buffer for the rows."""
     c, _ = _weighted_centre(x, w)
     # moments of the centred points X = (x - c, 1)
     B, _, N = x.shape
-    Y = x.new_empty(B, 12, N)
+    Y = x.new_empty(B, 12, N) if scratch is None else scratch
     torch.sub(x, c[:, :, None], out=Y[:, :3])
     Y[:, 3] = 1.0
     G = _moments(Y[:, :4], m, w, Y)
@@ -270,6 +275,7 @@ def initial_pose(
     w: torch.Tensor | None,
     fast: bool = False,
     uv_h: torch.Tensor | None = None,
+    scratch: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Closed-form pose for each sample: the better of DLT and plane homography.
 
@@ -279,6 +285,7 @@ def initial_pose(
         fast: null vectors by inverse iteration instead of eigh (for minimal sets).
         uv_h: optional (B, 3, N) homogeneous pixels ``(u, v, 1)``, if the caller has them
             (one matrix product then maps them to normalised coordinates).
+        scratch: optional (B, 12, N) buffer for the DLT's rows (its contents are lost).
 
     Returns:
         (R (B, 3, 3), t (B, 3)), finite for every sample.
@@ -290,7 +297,7 @@ def initial_pose(
     else:
         m = torch.bmm(Kinv[:, :2], uv_h)
     eye = torch.eye(3, dtype=x.dtype, device=x.device)
-    R_dlt, t_dlt, cov = _dlt(x, m, w, fast)
+    R_dlt, t_dlt, cov = _dlt(x, m, w, fast, scratch)
     candidates = [(R_dlt, t_dlt)]
     # the homography is only needed where the DLT may fail: fewer than 6 weighted points,
     # or (nearly) planar points (smallest / largest variance below 1e-3)

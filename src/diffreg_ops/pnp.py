@@ -139,9 +139,6 @@ class _Geometry(NamedTuple):
     n_xy: torch.Tensor  # (B, 2, N) its first two rows
     xn: torch.Tensor  # (B, N)
     yn: torch.Tensor  # (B, N)
-    e: torch.Tensor  # (B, 2, N) (u - cx, v - cy) of the projection: K_2 n_xy
-    eu: torch.Tensor  # (B, N)
-    ev: torch.Tensor  # (B, N)
     r: torch.Tensor  # (B, 2, N) residual (u, v) - (u, v)_obs
     p: torch.Tensor  # (B, 3, N) Z (d pi / dX)^T r = (fx r_u, s r_u + fy r_v, -(e . r))
     p_rows: tuple[torch.Tensor, torch.Tensor, torch.Tensor]  # its rows, (B, N) each
@@ -184,20 +181,22 @@ def _geometry_at(
     # (elementwise, not bmm: small-matrix bmm is slow, worse with out=)
     K2 = K[:, :2, :2].triu()  # (the model reads fx, s, fy, cx, cy of K, nothing else)
     fx, s, _, fy = K2.reshape(B, 4).split(1, 1)
-    e = left.new_empty(B, 2, N)
-    eu, ev = e.unbind(1)
-    torch.mul(xn, fx, out=eu).addcmul_(yn, s)
-    torch.mul(yn, fy, out=ev)
     if r is None:
         assert uv_obs is not None
-        r = torch.sub(e, uv_obs).add_(K[:, :2, 2:])
+        # r = e - uv_obs + (cx, cy) with e = K_2 n_xy = (u - cx, v - cy) of the projection
+        r = left.new_empty(B, 2, N)
+        ru, rv = r.unbind(1)
+        torch.mul(xn, fx, out=ru).addcmul_(yn, s)
+        torch.mul(yn, fy, out=rv)
+        r.sub_(uv_obs).add_(K[:, :2, 2:])
     ru, rv = r.unbind(1)
     right = left.new_empty(B, 9, N)
     cross, pz, p = right.split(3, 1)
     p0, p1, p2 = p.unbind(1)
     torch.mul(ru, fx, out=p0)
     torch.mul(rv, fy, out=p1).addcmul_(ru, s)
-    torch.mul(eu, ru, out=p2).addcmul_(ev, rv).neg_()
+    # p_z = -(e . r) = -(n_xy . p_xy), as e = K_2 n_xy and p_xy = K_2^T r
+    torch.mul(xn, p0, out=p2).addcmul_(yn, p1).neg_()
     return _Geometry(
         inv_z,
         iz_col,
@@ -205,9 +204,6 @@ def _geometry_at(
         n_xy,
         xn,
         yn,
-        e,
-        eu,
-        ev,
         r,
         p,
         (p0, p1, p2),
@@ -223,7 +219,8 @@ def _geometry_at(
 def _jacobian(K: torch.Tensor, g: _Geometry) -> tuple[torch.Tensor, torch.Tensor]:
     """The two (B, 6, N) residual Jacobian rows (u and v) wrt xi in the camera chart."""
     fx, fy, s = K[:, 0, 0, None], K[:, 1, 1, None], K[:, 0, 1, None]
-    iz, xn, yn, eu, ev = g.inv_z, g.xn, g.yn, g.eu, g.ev
+    iz, xn, yn = g.inv_z, g.xn, g.yn
+    eu, ev = xn * fx + yn * s, yn * fy  # (u - cx, v - cy) of the projection
     shape = iz.shape
     ju = [-yn * eu - s, fx + xn * eu, s * xn - fx * yn, fx * iz, s * iz, -eu * iz]
     jv = [-yn * ev - fy, xn * ev, fy * xn, torch.zeros_like(iz), fy * iz, -ev * iz]
@@ -897,12 +894,12 @@ def check_correspondences(
 
 
 class _BPnPFunction(torch.autograd.Function):
-    """(x, uv, K, w, R0, t0, xh, uvT) -> (R, t, rvec, cost, converged); backward by the
+    """(x, uv, K, w, R0, t0, xh, uvh) -> (R, t, rvec, cost, converged); backward by the
     implicit function theorem (and, for the cost, the envelope theorem: its pose term
     vanishes at a stationary point). ``x`` (B, N, 3) and ``uv`` (B, N, 2) are the
-    differentiable inputs, ``xh`` (B, 4, N) and ``uvT`` (B, 2, N) their detached
-    points-last copies that the solver works on (``xh`` homogeneous, ``(x, 1)``). ``w`` None
-    means unit weights."""
+    differentiable inputs, ``xh`` (B, 4, N) and ``uvh`` (B, 3, N) their detached
+    homogeneous points-last copies ``(x, 1)``, ``(u, v, 1)`` that the solver works on.
+    ``w`` None means unit weights; ``R0``, ``t0`` None: the closed-form initialisation."""
 
     @staticmethod
     def forward(
@@ -910,10 +907,10 @@ class _BPnPFunction(torch.autograd.Function):
         uv: torch.Tensor,
         K: torch.Tensor,
         w: torch.Tensor | None,
-        R0: torch.Tensor,
-        t0: torch.Tensor,
+        R0: torch.Tensor | None,
+        t0: torch.Tensor | None,
         xh: torch.Tensor,
-        uvT: torch.Tensor,
+        uvh: torch.Tensor,
         max_iters: int,
         polish_iters: int,
         hessian: str,
@@ -921,12 +918,16 @@ class _BPnPFunction(torch.autograd.Function):
         # (inference mode: the solver's hundreds of small ops dispatch faster; its outputs
         # are cloned out of it, so that autograd may save them)
         B, _, N = xh.shape
-        # the solver's rows, which the backward starts from where they are at the solution
-        # (made here, outside inference mode, so that autograd may save them)
-        rows = xh.new_empty(B, 11, N) if w is None else None
+        uvT = uvh[:, :2]
+        # one scratch buffer for the rows of the initialisation's DLT and then of the
+        # solver, which the backward starts from where they are at the solution (made here,
+        # outside inference mode, so that autograd may save them)
+        scratch = xh.new_empty(B, 12, N)
         with torch.inference_mode():
+            if R0 is None or t0 is None:
+                R0, t0 = initial_pose(xh[:, :3], uvT, K, w, uv_h=uvh, scratch=scratch)
             Rt, lin, decrement, fresh = _levenberg_marquardt(
-                xh, uvT, K, w, R0, t0, max_iters, polish_iters, rows
+                xh, uvT, K, w, R0, t0, max_iters, polish_iters, scratch[:, :11]
             )
             n_or_w = N if w is None else w
             stationary = _is_stationary(lin, n_or_w, rtol=1e-8, atol=1e-16, decrement=decrement)
@@ -939,17 +940,17 @@ class _BPnPFunction(torch.autograd.Function):
             R, t = Rt[..., :3], Rt[..., 3]
             cost = torch.where(finite, lin.cost, float("inf"))
             out = (R, t, _rotation_log(R), cost, converged, lin.hess)
-        saved_rows = xh.new_empty(0) if fresh is None or rows is None else rows
+        saved_rows = xh.new_empty(0) if fresh is None else scratch[:, :11]
         return (*(a.clone() for a in out), saved_rows)
 
     @staticmethod
     def setup_context(ctx: Any, inputs: tuple, output: tuple) -> None:
-        _, _, K, w, _, _, xh, uvT, _, _, hessian = inputs
+        _, _, K, w, _, _, xh, uvh, _, _, hessian = inputs
         R, t, rvec, _, converged, hess_gn, rows = output
         ctx.hessian = hessian
         ctx.mark_non_differentiable(converged, hess_gn, rows)
         ctx.set_materialize_grads(False)
-        ctx.save_for_backward(xh, uvT, K, w, R, t, rvec, converged, hess_gn, rows)
+        ctx.save_for_backward(xh, uvh, K, w, R, t, rvec, converged, hess_gn, rows)
 
     @staticmethod
     @once_differentiable
@@ -963,8 +964,8 @@ class _BPnPFunction(torch.autograd.Function):
         _grad_hess: Any,
         _grad_rows: Any,
     ) -> tuple:
-        xh, uv, K, w, R, t, rvec, converged, hess_gn, rows = ctx.saved_tensors
-        x = xh[:, :3]
+        xh, uvh, K, w, R, t, rvec, converged, hess_gn, rows = ctx.saved_tensors
+        x, uv = xh[:, :3], uvh[:, :2]
         n_x, n_uv, n_K, n_w = (bool(n) for n in ctx.needs_input_grad[:4])
         needs = (n_x, n_uv, n_K, n_w)
         # (inference mode: faster dispatch of the ~150 small ops; the gradients wrt the
@@ -1123,13 +1124,8 @@ def bpnp(
         # points-last layout (B, k, N) for the solver, homogeneous (its transforms and
         # projections are then plain matrix products)
         xh, uvh = _homogeneous(x.mT), _homogeneous(uv.mT)
-        xT, uvT = xh[:, :3], uvh[:, :2]
-        if pose_init is None:
-            w_init = None if w is None else w.detach()
-            with torch.inference_mode():  # (faster dispatch; the outputs are cloned out)
-                R0, t0 = initial_pose(xT, uvT, Kd.detach(), w_init, uv_h=uvh)
-            R0, t0 = R0.clone(), t0.clone()
-        else:
+        R0 = t0 = None  # the closed-form initialisation, run by the solver
+        if pose_init is not None:
             R_init, t_init = pose_init
             check_shape(R_init, "pose_init[0]", ("B", 3, 3), dims)
             check_shape(t_init, "pose_init[1]", ("B", 3), dims)
@@ -1140,7 +1136,7 @@ def bpnp(
 
     # the cost at the solution comes out of the solver, differentiable (envelope theorem)
     R, t, rvec, cost, converged, _, _ = _BPnPFunction.apply(
-        x, uv, Kd, w, R0, t0, xh, uvT, max_iters, polish_iters, hessian
+        x, uv, Kd, w, R0, t0, xh, uvh, max_iters, polish_iters, hessian
     )
     if not all_valid:
         converged = converged & valid
