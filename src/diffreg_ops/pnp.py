@@ -332,13 +332,19 @@ def _moment_map_basis() -> torch.Tensor:
     return out.reshape(16, -1)
 
 
-_MOMENT_MAP = _moment_map_basis()
+# the map has ~200 non-zero entries in ~160 of its 121 * 43 columns: kept as those columns
+_MOMENT_MAP_FULL = _moment_map_basis()
+_MOMENT_MAP_COLS = _MOMENT_MAP_FULL.abs().sum(0).nonzero()[:, 0]
+_MOMENT_MAP = _MOMENT_MAP_FULL[:, _MOMENT_MAP_COLS].contiguous()  # (16, ~160)
+del _MOMENT_MAP_FULL
 
 
 def _moment_map(K: torch.Tensor) -> torch.Tensor:
     """(B, 121, 43): ``G.flatten(1) @ map = (hess.flatten(1), grad, cost)``."""
     k = torch.stack([K[:, 0, 0], K[:, 1, 1], K[:, 0, 1], torch.ones_like(K[:, 0, 0])], -1)
-    return ((k[:, :, None] * k[:, None, :]).view(-1, 16) @ _MOMENT_MAP.to(K)).view(-1, 121, 43)
+    entries = (k[:, :, None] * k[:, None, :]).view(-1, 16) @ _MOMENT_MAP.to(K)
+    cols = _MOMENT_MAP_COLS.to(K.device)
+    return K.new_zeros(K.shape[0], 121 * 43).index_copy_(1, cols, entries).view(-1, 121, 43)
 
 
 def _homogeneous(x: torch.Tensor) -> torch.Tensor:
