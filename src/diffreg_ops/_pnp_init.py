@@ -89,6 +89,19 @@ def _horn_rotation(M: torch.Tensor) -> torch.Tensor:
     return ((q[:, :, None] * q[:, None, :]).view(-1, 16) @ C.T).view(-1, 3, 3)
 
 
+def _pinhole_inverse(K: torch.Tensor) -> torch.Tensor:
+    """The top two rows (B, 2, 3) of ``K^-1`` for pinhole intrinsics
+    ``[[fx, s, cx], [0, fy, cy], [0, 0, 1]]`` (B, 3, 3), in closed form (a LAPACK inverse of
+    tiny matrices costs more than these few elementwise ops):
+    ``[[1/fx, -s/(fx fy), (s cy - cx fy)/(fx fy)], [0, 1/fy, -cy/fy]]``."""
+    fx, s, cx, _, fy, cy = K[:, :2].reshape(-1, 6).unbind(1)
+    ifx, ify = fx.reciprocal(), fy.reciprocal()
+    sxy = s * ifx * ify
+    return torch.stack(
+        [ifx, -sxy, cy * sxy - cx * ifx, torch.zeros_like(fx), ify, -cy * ify], -1
+    ).view(-1, 2, 3)
+
+
 def _det3(M: torch.Tensor) -> torch.Tensor:
     """Determinants of (..., 3, 3) matrices, as the triple product of the columns (a few
     elementwise ops; ``torch.det`` runs an LU per matrix)."""
@@ -203,11 +216,10 @@ def _dlt(
     if fast:
         P = _smallest_eigenvector(A, fast)
     else:
-        # the scale is fixed by P'[2, 3] = 1 instead of |P'| = 1 (one 11x11 Cholesky solve,
-        # several times cheaper than eigh): with centred points P[2, 3] is the depth of the
-        # centroid (times the unknown scale), never 0 for a scene in front of the camera
-        L, info = torch.linalg.cholesky_ex(A[:, :11, :11])
-        sol = torch.cholesky_solve(-A[:, :11, 11:], L)
+        # the scale is fixed by P'[2, 3] = 1 instead of |P'| = 1 (one 11x11 solve, several
+        # times cheaper than eigh): with centred points P[2, 3] is the depth of the centroid
+        # (times the unknown scale), never 0 for a scene in front of the camera
+        sol, info = torch.linalg.solve_ex(A[:, :11, :11], -A[:, :11, 11:])
         P = torch.cat([sol[..., 0], torch.ones_like(sol[:, :1, 0])], -1)
         ok = (info == 0) & is_finite(sol.sum((1, 2)))
         if not bool(ok.all()):  # singular (degenerate) samples: the eigenvector instead
@@ -290,8 +302,9 @@ def initial_pose(
     Returns:
         (R (B, 3, 3), t (B, 3)), finite for every sample.
     """
-    # normalised image coordinates m = K^-1 (u, v, 1) (K upper triangular, K[2, 2] = 1)
-    Kinv = torch.linalg.inv_ex(K)[0]
+    # normalised image coordinates m = K^-1 (u, v, 1) (the pinhole model reads fx, s, cx,
+    # fy, cy of K: upper triangular with K[2, 2] = 1)
+    Kinv = _pinhole_inverse(K)
     if uv_h is None:
         m = torch.baddbmm(Kinv[:, :2, 2:], Kinv[:, :2, :2], uv)
     else:
