@@ -702,6 +702,7 @@ def _vee_trace_basis() -> torch.Tensor:
 
 
 _VEE_TRACE = _vee_trace_basis()
+_VEE = _VEE_TRACE[:, :3].contiguous()  # (9, 3): R.flatten(1) @ _VEE = vee(R - R^T)
 
 
 # (0.5 vee(R - R^T), cos(angle)) = R.flatten(1) @ _HALF_VEE_TRACE + _COS_BIAS
@@ -990,8 +991,7 @@ class _BPnPFunction(torch.autograd.Function):
                 #   ->  dL/dw = vee(G_R R^T - R G_R^T) + t x G_t,  dL/dt = G_t
                 g_w = torch.zeros_like(t)
                 if grad_R is not None:
-                    M = (grad_R @ R.transpose(-1, -2)).flatten(1)
-                    g_w = M @ _VEE_TRACE[:, :3].to(M)
+                    g_w = (grad_R @ R.mT).flatten(1) @ _VEE.to(R)
                 if grad_rvec is not None:
                     g_w = g_w + _log_jacobian_t(rvec, grad_rvec)
                 if grad_t is None:
@@ -1002,10 +1002,12 @@ class _BPnPFunction(torch.autograd.Function):
                     H = hess_gn + _second_order_terms(K, w, geo)
                 else:
                     H = hess_gn
-                v = -_solve(H, g_xi)  # the minus sign of the implicit function theorem
-            # samples that did not converge get zero gradient: every term of the vjp is a
-            # multiple of v or of the cost's upstream gradient, and the geometry is finite
-            v = torch.where(converged[:, None], v, 0.0)
+                sol, info = torch.linalg.solve_ex(H, g_xi[..., None])
+                # samples that did not converge (or whose exact Hessian is singular) get zero
+                # gradient: every term of the vjp is a multiple of v or of the cost's
+                # upstream gradient, and the geometry is finite; the minus sign is the
+                # implicit function theorem's
+                v = torch.where(((info == 0) & converged)[:, None], sol[..., 0], 0.0).neg_()
             if grad_cost is not None:
                 grad_cost = torch.where(converged, grad_cost, 0.0)
             grads = _stationarity_vjp(
