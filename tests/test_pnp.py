@@ -234,6 +234,19 @@ def test_backward_from_the_solver_rows_equals_the_recomputed_one(
         torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-12)
 
 
+def test_one_camera_and_per_sample_cameras_agree() -> None:
+    # a (3, 3) K takes the cached map of one camera, a (B, 3, 3) K one map per sample
+    x, uv, K, _, _ = make_problem(B=3, N=40, noise=1.0, seed=11)
+    K = K.clone()
+    K[0, 1] = 0.7  # with skew
+    one = dro.bpnp(x, uv, K)
+    per_sample = dro.bpnp(x, uv, K.expand(3, 3, 3).contiguous())
+    torch.testing.assert_close(one.R, per_sample.R, rtol=0, atol=1e-12)
+    torch.testing.assert_close(one.cost, per_sample.cost, rtol=1e-12, atol=0)
+    cached = pnp_module._shared_moment_map(K[0, 0].item(), K[1, 1].item(), 0.7, F64, K.device)
+    torch.testing.assert_close(cached, pnp_module._moment_map(K[None])[0], rtol=0, atol=0)
+
+
 def test_well_conditioned_is_the_scaled_eigenvalue_test() -> None:
     g = torch.Generator().manual_seed(4)
     A = torch.randn(200, 6, 5, dtype=F64, generator=g)  # rank 5, plus a ridge

@@ -19,6 +19,7 @@ product of the stationarity condition, linear in N in time and memory.
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import Any, NamedTuple
 
@@ -347,6 +348,17 @@ def _moment_map(K: torch.Tensor) -> torch.Tensor:
     return K.new_zeros(K.shape[0], 121 * 43).index_copy_(1, cols, entries).view(-1, 121, 43)
 
 
+@functools.lru_cache(maxsize=8)
+def _shared_moment_map(
+    fx: float, fy: float, s: float, dtype: torch.dtype, device: torch.device
+) -> torch.Tensor:
+    """:func:`_moment_map` (121, 43) of one camera, cached: a batch with one K, call after
+    call (a dataset's camera), builds its map once. Read-only."""
+    with torch.inference_mode(False):  # (a normal tensor, usable in and out of it)
+        K = torch.tensor([[fx, s, 0.0], [0.0, fy, 0.0], [0.0, 0.0, 1.0]], dtype=dtype)
+        return _moment_map(K[None])[0].to(device)
+
+
 def _homogeneous(x: torch.Tensor) -> torch.Tensor:
     """(B, k, N) -> (B, k + 1, N): a row of ones appended."""
     xh = x.new_empty(x.shape[0], x.shape[1] + 1, x.shape[2])
@@ -384,7 +396,13 @@ def _prepare(
     fx, fy, s = K[:, 0, 0, None], K[:, 1, 1, None], K[:, 0, 1, None]
     # one K for the whole batch (expanded, stride 0): one map, applied by one mm
     shared = K.stride(0) == 0
-    gmap = _moment_map(K[:1])[0] if shared else _moment_map(K)
+    if shared:
+        (fx0, s0), (_, fy0) = K[0, :2, :2].tolist()
+        gmap = _shared_moment_map(fx0, fy0, s0, K.dtype, K.device)
+        skew = s0 != 0
+    else:
+        gmap = _moment_map(K)
+        skew = bool((s != 0).any())
     G = x.new_empty(B, 11, 11)
     X = x.new_empty(B, 3, N)
     # views: 1/|Z| slot, (x_n, y_n) slot, r_u, r_v, (r_u, r_v), (x_n^2, x_n y_n), y_n^2,
@@ -399,7 +417,7 @@ def _prepare(
         sw_col,
         fx,
         fy,
-        s if bool((s != 0).any()) else None,
+        s if skew else None,
         cu,
         cv,
         gmap,
