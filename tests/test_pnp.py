@@ -175,14 +175,20 @@ def test_is_finite_matches_isfinite() -> None:
     assert torch.equal(is_finite(a.float()), torch.isfinite(a.float()))
 
 
+def _solver_case(case: str, w: torch.Tensor | None = None) -> tuple:
+    """A case of CASES (B=8, N=50) laid out for the solver, its start and its solution."""
+    x, uv, K, _, _ = make_problem(B=8, N=50, seed=7, **CASES[case])
+    xT, uvT, Kb = x.mT.contiguous(), uv.mT.contiguous(), K.expand(8, 3, 3)
+    R0, t0 = initial_pose(xT, uvT, Kb, None)
+    solution = _levenberg_marquardt(_homogeneous(xT), uvT, Kb, w, R0, t0, 50, 4)
+    return xT, uvT, Kb, solution
+
+
 @pytest.mark.parametrize("case", list(CASES))
 def test_solver_decrement_reuse_agrees_with_a_fresh_solve(case: str) -> None:
     # the solver hands back its last (damped) decrement only where it may stand for the
     # undamped one; `converged`'s stationarity test must then decide as a fresh solve does
-    x, uv, K, _, _ = make_problem(B=8, N=50, seed=7, **CASES[case])
-    xT, uvT, Kb = x.mT.contiguous(), uv.mT.contiguous(), K.expand(8, 3, 3)
-    R0, t0 = initial_pose(xT, uvT, Kb, None)
-    _, lin, dec, _ = _levenberg_marquardt(_homogeneous(xT), uvT, Kb, None, R0, t0, 50, 4)
+    _, lin, dec, _ = _solver_case(case)[3]
     assert dec is not None  # these problems all end with tiny damping
     fresh = _is_stationary(lin, 50, rtol=1e-8, atol=1e-16)
     reused = _is_stationary(lin, 50, rtol=1e-8, atol=1e-16, decrement=dec)
@@ -193,17 +199,14 @@ def test_solver_decrement_reuse_agrees_with_a_fresh_solve(case: str) -> None:
 def test_solver_rows_are_the_geometry_at_its_solution(case: str) -> None:
     # with unit weights the solver hands back its last per-point rows where they are at the
     # returned pose; the backward's geometry from them equals the one computed afresh
-    x, uv, K, _, _ = make_problem(B=8, N=50, seed=7, **CASES[case])
-    xT, uvT, Kb = x.mT.contiguous(), uv.mT.contiguous(), K.expand(8, 3, 3)
-    R0, t0 = initial_pose(xT, uvT, Kb, None)
-    Rt, _, _, rows = _levenberg_marquardt(_homogeneous(xT), uvT, Kb, None, R0, t0, 50, 4)
+    xT, uvT, Kb, (Rt, _, _, rows) = _solver_case(case)
     assert rows is not None
     got = _geometry_at(rows[:, :4], Kb, r=rows[:, 9:])
     ref = _geometry(xT, uvT, Kb, Rt[..., :3], Rt[..., 3])
     for name in ("left", "r", "p"):
         torch.testing.assert_close(getattr(got, name), getattr(ref, name), rtol=1e-12, atol=1e-9)
     w = torch.ones(8, 50, dtype=F64)  # weighted rows carry sqrt(w): not handed back
-    assert _levenberg_marquardt(_homogeneous(xT), uvT, Kb, w, R0, t0, 50, 4)[3] is None
+    assert _solver_case(case, w)[3][3] is None
 
 
 def test_backward_from_the_solver_rows_equals_the_recomputed_one(
