@@ -250,6 +250,21 @@ def test_one_camera_and_per_sample_cameras_agree() -> None:
     torch.testing.assert_close(cached, pnp_module._moment_map(K[None])[0], rtol=0, atol=0)
 
 
+def test_zero_weight_point_behind_the_camera_gets_zero_weight_gradient() -> None:
+    x, uv, K, R, t = make_problem(B=2, N=12, noise=1.0, seed=5)
+    x_cam = dro.transform_points(x, R, t)
+    x_cam[0, 0] = torch.tensor([0.5, -0.3, -3.0], dtype=F64)  # behind the camera
+    x = dro.transform_points(x_cam, *dro.invert_pose(R, t))
+    w = torch.ones(2, 12, dtype=F64)
+    w[0, 0] = 0.0
+    wr = w.clone().requires_grad_()
+    sol = dro.bpnp(x, uv, K, wr)
+    assert bool(sol.converged.all())
+    (sol.t.sum() + sol.R.sum()).backward()
+    assert wr.grad is not None and bool(torch.isfinite(wr.grad).all())
+    assert wr.grad[0, 0] == 0.0 and bool((wr.grad[0, 1:] != 0).all())
+
+
 def test_well_conditioned_is_the_scaled_eigenvalue_test() -> None:
     g = torch.Generator().manual_seed(4)
     A = torch.randn(200, 6, 5, dtype=F64, generator=g)  # rank 5, plus a ridge

@@ -150,6 +150,7 @@ class _Geometry(NamedTuple):
     pz: torch.Tensor  # (B, 3, N) rows 3-5 of `right`
     kf: tuple[torch.Tensor, torch.Tensor, torch.Tensor]  # fx, fy, s of K, each (B, 1)
     K2: torch.Tensor  # (B, 2, 2) [[fx, s], [0, fy]]
+    front: torch.Tensor | None = None  # (B, N) Z > 0, where known (see _stationarity_vjp)
 
 
 def _geometry(
@@ -165,7 +166,7 @@ def _geometry(
     torch.abs(X[:, 2:], out=iz_col).clamp_min_(1e-12).reciprocal_()
     one.fill_(1.0)
     torch.mul(X[:, :2], iz_col, out=n_xy)
-    return _geometry_at(left, K, uv_obs=uv_obs)
+    return _geometry_at(left, K, uv_obs=uv_obs)._replace(front=X[:, 2] > 0)
 
 
 def _geometry_at(
@@ -621,6 +622,11 @@ def _stationarity_vjp(
     if needs[3] and w is not None and q is not None:
         qw = q if gc is None else torch.addcmul(q, g.r, gc, value=0.5)
         grad_w = 2.0 * (g.r * qw).sum(1)
+        # a point behind the camera (it has weight 0 in a converged sample) gets zero
+        # gradient: with any positive weight the sample would have no valid solution, and
+        # its residual is that of a stand-in depth |Z|
+        if g.front is not None:
+            grad_w = grad_w * g.front
     if needs[1] and not direct_uv and q is not None:
         qu = q if gc is None else torch.addcmul(q, g.r, gc)
         if points_first:  # one strided pass writes the (B, N, 2) layout
@@ -1080,7 +1086,9 @@ def bpnp(
         points_3d: :math:`(B, N, 3)` world points, ``N >= 4``.
         points_2d: :math:`(B, N, 2)` pixels ``(u, v) = (column, row)``.
         K: :math:`(B, 3, 3)` or :math:`(3, 3)` pinhole intrinsics.
-        weights: optional :math:`(B, N)` non-negative weights (default 1).
+        weights: optional :math:`(B, N)` non-negative weights (default 1). A point of
+            weight 0 may lie behind the camera; its weight then gets zero gradient (with
+            any positive weight the sample would have no valid solution).
         pose_init: optional ``(R (B, 3, 3), t (B, 3))`` starting pose; default: closed-form
             (the better of a DLT and a plane homography per sample, so planar scenes work).
         max_iters: Levenberg-Marquardt iterations at most (the loop stops early when every
