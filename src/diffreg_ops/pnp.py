@@ -930,10 +930,12 @@ class _BPnPFunction(torch.autograd.Function):
     vanishes at a stationary point). ``x`` (B, N, 3) and ``uv`` (B, N, 2) are the
     differentiable inputs, ``xh`` (B, 4, N) and ``uvh`` (B, 3, N) their detached
     homogeneous points-last copies ``(x, 1)``, ``(u, v, 1)`` that the solver works on.
-    ``w`` None means unit weights; ``R0``, ``t0`` None: the closed-form initialisation."""
+    ``w`` None means unit weights; ``R0``, ``t0`` None: the closed-form initialisation.
+    (The ``forward(ctx, ...)`` form: with ``setup_context`` every call costs ~45 us more.)"""
 
     @staticmethod
     def forward(
+        ctx: Any,
         x: torch.Tensor,
         uv: torch.Tensor,
         K: torch.Tensor,
@@ -971,17 +973,13 @@ class _BPnPFunction(torch.autograd.Function):
             R, t = Rt[..., :3], Rt[..., 3]
             cost = torch.where(finite, lin.cost, float("inf"))
             out = (R, t, _rotation_log(R), cost, converged, lin.hess)
-        saved_rows = xh.new_empty(0) if fresh is None else scratch[:, :11]
-        return (*(a.clone() for a in out), saved_rows)
-
-    @staticmethod
-    def setup_context(ctx: Any, inputs: tuple, output: tuple) -> None:
-        _, _, K, w, _, _, xh, uvh, _, _, hessian = inputs
-        R, t, rvec, _, converged, hess_gn, rows = output
+        R, t, rvec, cost, converged, hess_gn = (a.clone() for a in out)
+        rows = xh.new_empty(0) if fresh is None else scratch[:, :11]
         ctx.hessian = hessian
-        ctx.mark_non_differentiable(converged, hess_gn, rows)
+        ctx.mark_non_differentiable(converged)
         ctx.set_materialize_grads(False)
         ctx.save_for_backward(xh, uvh, K, w, R, t, rvec, converged, hess_gn, rows)
+        return R, t, rvec, cost, converged
 
     @staticmethod
     @once_differentiable
@@ -992,8 +990,6 @@ class _BPnPFunction(torch.autograd.Function):
         grad_rvec: torch.Tensor | None,
         grad_cost: torch.Tensor | None,
         _grad_conv: Any,
-        _grad_hess: Any,
-        _grad_rows: Any,
     ) -> tuple:
         xh, uvh, K, w, R, t, rvec, converged, hess_gn, rows = ctx.saved_tensors
         x, uv = xh[:, :3], uvh[:, :2]
@@ -1169,7 +1165,7 @@ def bpnp(
             t0 = torch.where(ok[:, None], t0, torch.zeros_like(t0))
 
     # the cost at the solution comes out of the solver, differentiable (envelope theorem)
-    R, t, rvec, cost, converged, _, _ = _BPnPFunction.apply(
+    R, t, rvec, cost, converged = _BPnPFunction.apply(
         x, uv, Kd, w, R0, t0, xh, uvh, max_iters, polish_iters, hessian
     )
     if not all_valid:
