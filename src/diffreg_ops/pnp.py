@@ -104,9 +104,9 @@ class _State(NamedTuple):
 def _state(like: torch.Tensor) -> _State:
     B = like.shape[0]
     buf = like.new_zeros(B, _WIDTH)
-    Rt_flat, hess_flat, grad, cost_col, _, lam_col = buf.split([12, 36, 6, 1, 1, 1], 1)
+    Rt_flat, hess_flat, grad, cost_col, _, lam_col = buf.split_with_sizes([12, 36, 6, 1, 1, 1], 1)
     Rt, hess = Rt_flat.view(B, 3, 4), hess_flat.view(B, 6, 6)
-    R, t_col = Rt.split([3, 1], 2)
+    R, t_col = Rt.split_with_sizes([3, 1], 2)
     cost, minz, lam = buf[:, _COST:].unbind(1)
     return _State(
         buf,
@@ -162,7 +162,7 @@ def _geometry(
     # (bool-mask ops are several times slower than arithmetic on CPU, so none here: points
     # behind the camera get a finite stand-in depth |Z|; the callers check cheirality)
     left = x.new_empty(B, 4, N)
-    n_xy, one, iz_col = left.split([2, 1, 1], 1)
+    n_xy, one, iz_col = left.split_with_sizes([2, 1, 1], 1)
     torch.abs(X[:, 2:], out=iz_col).clamp_min_(1e-12).reciprocal_()
     one.fill_(1.0)
     torch.mul(X[:, :2], iz_col, out=n_xy)
@@ -182,7 +182,7 @@ def _geometry_at(
     xn, yn, _, inv_z = left.unbind(1)
     # (elementwise, not bmm: small-matrix bmm is slow, worse with out=)
     K2 = K[:, :2, :2].triu()  # (the model reads fx, s, fy, cx, cy of K, nothing else)
-    fx, s, _, fy = K2.reshape(B, 4).split(1, 1)
+    fx, s, _, fy = K2.reshape(B, 4).split_with_sizes([1, 1, 1, 1], 1)
     if r is None:
         assert uv_obs is not None
         # r = e - uv_obs + (cx, cy) with e = K_2 n_xy = (u - cx, v - cy) of the projection
@@ -193,7 +193,7 @@ def _geometry_at(
         r.sub_(uv_obs).add_(K[:, :2, 2:])
     ru, rv = r.unbind(1)
     right = left.new_empty(B, 9, N)
-    cross, pz, p = right.split(3, 1)
+    cross, pz, p = right.split_with_sizes([3, 3, 3], 1)
     p0, p1, p2 = p.unbind(1)
     torch.mul(ru, fx, out=p0)
     torch.mul(rv, fy, out=p1).addcmul_(ru, s)
@@ -409,7 +409,7 @@ def _prepare(
     # views: 1/|Z| slot, (x_n, y_n) slot, r_u, r_v, (r_u, r_v), (x_n^2, x_n y_n), y_n^2,
     # (x_n/Z, y_n/Z), row 1 (y_n, times sqrt(w))
     row = a.unbind(1)
-    xy_slot, _, _, sq, _, z_slot, r = a.split([2, 1, 1, 2, 1, 2, 2], 1)
+    xy_slot, _, _, sq, _, z_slot, r = a.split_with_sizes([2, 1, 1, 2, 1, 2, 2], 1)
     views = (row[3], xy_slot, row[9], row[10], r, sq, row[6], z_slot, row[1])
     xy_views = (*xy.unbind(1), xy[:, :1])
     return _Problem(
@@ -607,7 +607,7 @@ def _stationarity_vjp(
     B, _, N = g.left.shape
     Awt = (v @ _HAT_T.to(v)).view(B, 3, 4)  # [hat(v_w) | v_t]
     b = torch.bmm(Awt, g.left)  # (v_w x X + v_t) / Z = v_w x n + v_t / Z
-    bxy, bz = b.split([2, 1], 1)
+    bxy, bz = b.split_with_sizes([2, 1], 1)
     d = torch.addcmul(bxy, g.n_xy, bz, value=-1.0)  # q = K_2 d
     w2: torch.Tensor | float = 2.0 if w is None else (2.0 * w)[:, None]
     gc = None if cost_grad is None else cost_grad[:, None, None]
@@ -642,7 +642,7 @@ def _stationarity_vjp(
             G.addcmul_(p, gc, value=-1.0)
         # - [K_2^T q; -e . q] with K_2^T q = K_2^T K_2 d =: u and e . q = n_xy . u; + p . b
         u = (g.K2.mT @ g.K2) @ d
-        Gxy, G2 = G.split([2, 1], 1)
+        Gxy, G2 = G.split_with_sizes([2, 1], 1)
         Gxy.sub_(u)
         G2.add_(torch.linalg.vecdot(g.n_xy, u, dim=1)[:, None])
         G2.add_(torch.linalg.vecdot(p, b, dim=1)[:, None])
@@ -740,7 +740,9 @@ def _rotation_log(R: torch.Tensor) -> torch.Tensor:
     exceeds 2 pi / 3 the axis from the symmetric part (that function's near-pi regime, with
     its sign convention at pi)."""
     hv_cos = torch.addmm(_COS_BIAS.to(R), R.flatten(1), _HALF_VEE_TRACE.to(R))
-    hv, cos = hv_cos.split([3, 1], 1)  # vee(R - R^T) / 2 = sin(angle) axis, and cos(angle)
+    hv, cos = hv_cos.split_with_sizes(
+        [3, 1], 1
+    )  # vee(R - R^T) / 2 = sin(angle) axis, and cos(angle)
     sin = torch.linalg.vector_norm(hv, dim=-1, keepdim=True)
     angle = torch.atan2(sin, cos)  # accurate over [0, pi]
     rvec = torch.where(sin > 0, angle / sin, 1.0) * hv  # (angle / sin(angle): 1 at angle 0)
