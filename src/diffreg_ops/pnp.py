@@ -195,6 +195,7 @@ def _geometry_at(
     right = left.new_empty(B, 9, N)
     cross, pz, p = right.split_with_sizes([3, 3, 3], 1)
     p0, p1, p2 = p.unbind(1)
+    c0, c1, c2 = cross.unbind(1)
     torch.mul(ru, fx, out=p0)
     torch.mul(rv, fy, out=p1).addcmul_(ru, s)
     # p_z = -(e . r) = -(n_xy . p_xy), as e = K_2 n_xy and p_xy = K_2^T r
@@ -211,7 +212,7 @@ def _geometry_at(
         (p0, p1, p2),
         left,
         right,
-        cross.unbind(1),
+        (c0, c1, c2),
         pz,
         (fx, fy, s),
         K2,
