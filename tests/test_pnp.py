@@ -498,6 +498,9 @@ def _degenerate(
         x[1, 2, 1] = float("inf")
     elif kind == "three_weights":
         w[1, 3:] = 0.0
+    elif kind == "singular_K":
+        K = K.expand(x.shape[0], 3, 3).clone()
+        K[1, 0, 0] = 0.0
     return x, uv, K, w
 
 
@@ -511,6 +514,7 @@ def _degenerate(
         "nan_pixel",
         "inf_point",
         "three_weights",
+        "singular_K",
     ],
 )
 def test_degenerate_sample_is_flagged_finite_and_isolated(kind: str) -> None:
@@ -547,6 +551,8 @@ def test_bad_input_raises_naming_the_argument() -> None:
         dro.bpnp(x[..., :2], uv, K)
     with pytest.raises(dro.ShapeError, match="N >= 4"):
         dro.bpnp(x[:, :3], uv[:, :3], K)
+    with pytest.raises(dro.ShapeError, match="B >= 1"):
+        dro.bpnp(x[:0], uv[:0], K)
     with pytest.raises(dro.ShapeError, match="K"):
         dro.bpnp(x, uv, K[:2])
     with pytest.raises(dro.ShapeError, match="weights"):

@@ -94,3 +94,22 @@ def test_bad_input() -> None:
         dro.pnp_ransac(x, uv, K, confidence=1.0)
     with pytest.raises(dro.ShapeError, match="points_2d"):
         dro.pnp_ransac(x, uv[:, :10], K)
+
+
+def test_invalid_sample_is_flagged_and_isolated() -> None:
+    # a singular K (fx = 0) and a NaN point: finite outputs, converged=False, and the
+    # other samples as in a batch without them
+    x, uv, K, _, _, _ = with_outliers(0.3, B=3, seed=6)
+    ref = dro.pnp_ransac(x, uv, K, generator=torch.Generator().manual_seed(1))
+    for kind in ("singular_K", "nan_point"):
+        xb, Kb = x.clone(), K.expand(3, 3, 3).clone()
+        if kind == "singular_K":
+            Kb[1, 0, 0] = 0.0
+        else:
+            xb[1, 5, 2] = float("nan")
+        sol = dro.pnp_ransac(xb, uv, Kb, generator=torch.Generator().manual_seed(1))
+        assert sol.converged.tolist() == [True, False, True]
+        assert bool(torch.isfinite(sol.R).all()) and bool(torch.isfinite(sol.t).all())
+        for b in (0, 2):
+            assert torch.equal(sol.inliers[b], ref.inliers[b])
+            torch.testing.assert_close(sol.R[b], ref.R[b], atol=1e-9, rtol=0)

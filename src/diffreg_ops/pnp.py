@@ -924,6 +924,8 @@ def check_correspondences(
         raise ShapeError(
             f"points_3d: {what} needs N >= {min_points} points, got shape {tuple(points_3d.shape)}"
         )
+    if dims["B"] < 1:
+        raise ShapeError(f"points_3d: {what} needs a batch of B >= 1, got shape (0, N, 3)")
     return dims, check_intrinsics(K, dims["B"], points_3d, ref_name="points_3d")
 
 
@@ -1102,7 +1104,7 @@ def bpnp(
         invalid (non-finite values, fewer than 4 positive weights) or whose geometry is
         degenerate (collinear or coincident points, points behind the camera) come back with
         ``converged=False``, finite ``R``, ``t`` and zero gradient; the other samples are
-        unaffected.
+        unaffected. A singular K (``fx fy = 0``) counts as invalid input.
 
     Raises:
         ShapeError: wrong ranks or sizes, mismatched ``B`` or ``N``, or ``N < 4``.
@@ -1137,9 +1139,9 @@ def bpnp(
 
     # samples with invalid input are replaced by a well-posed stand-in and flagged: a sum
     # is non-finite where an input is (or where the sum overflows, at |values| ~ 1e308,
-    # which is flagged too), one pass over each input
+    # which is flagged too), one pass over each input; K / (fx fy) is where K is singular
     with torch.no_grad():
-        probe = x.sum((1, 2)) + uv.sum((1, 2)) + Kd.sum((1, 2))
+        probe = x.sum((1, 2)) + uv.sum((1, 2)) + Kd.sum((1, 2)) / (Kd[:, 0, 0] * Kd[:, 1, 1])
         if w is not None:
             probe = probe + w.sum(-1)
         valid = is_finite(probe)

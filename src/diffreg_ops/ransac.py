@@ -155,6 +155,10 @@ def pnp_ransac(
         x = torch.where(finite[:, None], x, torch.zeros_like(x))
         uv = torch.where(finite[:, None], uv, torch.zeros_like(uv))
         Kd = torch.where(torch.isfinite(Kd), Kd, torch.eye(3, dtype=f64, device=dev))
+        # (a singular K, fx fy = 0, too: such a sample's hypotheses are meaningless, and the
+        # final bpnp flags it)
+        singular = (Kd[:, 0, 0] * Kd[:, 1, 1] == 0)[:, None, None]
+        Kd = torch.where(singular, torch.eye(3, dtype=f64, device=dev), Kd)
 
         k, thr2 = sample_size, threshold * threshold
         n_valid = finite.sum(-1).clamp_min(1)
