@@ -148,7 +148,6 @@ class _Geometry(NamedTuple):
     right: torch.Tensor  # (B, 9, N) (n x p, p / |Z|, p)
     cross_rows: tuple[torch.Tensor, torch.Tensor, torch.Tensor]  # rows 0-2 of `right`
     pz: torch.Tensor  # (B, 3, N) rows 3-5 of `right`
-    kf: tuple[torch.Tensor, torch.Tensor, torch.Tensor]  # fx, fy, s of K, each (B, 1)
     K2: torch.Tensor  # (B, 2, 2) [[fx, s], [0, fy]]
     front: torch.Tensor | None = None  # (B, N) Z > 0, where known (see _stationarity_vjp)
 
@@ -191,7 +190,8 @@ def _geometry_at(
         torch.mul(xn, fx, out=ru).addcmul_(yn, s)
         torch.mul(yn, fy, out=rv)
         r.sub_(uv_obs).add_(K[:, :2, 2:])
-    ru, rv = r.unbind(1)
+    else:
+        ru, rv = r.unbind(1)
     right = left.new_empty(B, 9, N)
     cross, pz, p = right.split_with_sizes([3, 3, 3], 1)
     p0, p1, p2 = p.unbind(1)
@@ -214,7 +214,6 @@ def _geometry_at(
         right,
         (c0, c1, c2),
         pz,
-        (fx, fy, s),
         K2,
     )
 
@@ -276,7 +275,7 @@ _ROW_ORDER = (1, 2, 0, 6, 3, 4, 5, 7, 8, 9, 10)  # stored row k is row _ROW_ORDE
 
 
 class _Problem(NamedTuple):
-    """Per-solve constants of :func:`_linearize` (x (B,3,N), uv (B,2,N)), and the scratch
+    """Per-solve constants of :func:`_linearize_into` (xh (B,4,N), uv (B,2,N)), and the scratch
     buffers with the views into them that every linearisation writes (made once: every
     indexing op costs a dispatch)."""
 
@@ -378,10 +377,9 @@ def _prepare(
 ) -> _Problem:
     """``xh`` (B, 4, N) homogeneous points, ``uv`` (B, 2, N); ``rows``: an optional
     (B, 11, N) buffer for the rows (else one is made)."""
-    x = xh
-    B, _, N = x.shape
+    B, _, N = xh.shape
     cu, cv = (K[:, :2, 2:] - uv).unbind(1)
-    a = x.new_empty(B, 11, N) if rows is None else rows
+    a = xh.new_empty(B, 11, N) if rows is None else rows
     if w is None:
         sw = sw_col = lift = zlift = None
         a[:, 2] = 1.0
@@ -393,7 +391,7 @@ def _prepare(
         lift = _lift(w)
         zlift = torch.empty_like(w)
         a[:, 2] = sw
-        xy = x.new_empty(B, 2, N)
+        xy = xh.new_empty(B, 2, N)
         iz = torch.empty_like(w)
     fx, fy, s = K[:, 0, 0, None], K[:, 1, 1, None], K[:, 0, 1, None]
     # one K for the whole batch (expanded, stride 0): one map, applied by one mm
@@ -405,8 +403,8 @@ def _prepare(
     else:
         gmap = _moment_map(K)
         skew = bool((s != 0).any())
-    G = x.new_empty(B, 11, 11)
-    X = x.new_empty(B, 3, N)
+    G = xh.new_empty(B, 11, 11)
+    X = xh.new_empty(B, 3, N)
     # views: 1/|Z| slot, (x_n, y_n) slot, r_u, r_v, (r_u, r_v), (x_n^2, x_n y_n), y_n^2,
     # (x_n/Z, y_n/Z), row 1 (y_n, times sqrt(w))
     row = a.unbind(1)
@@ -437,9 +435,9 @@ def _prepare(
         zlift,
         G,
         G.view(B, 121) if shared else G.view(B, 1, 121),
-        _HAT.to(x),
-        x.new_tensor([1 / math.pi, 0.5 / math.pi]),
-        torch.eye(3, dtype=x.dtype, device=x.device),
+        _HAT.to(xh),
+        xh.new_tensor([1 / math.pi, 0.5 / math.pi]),
+        torch.eye(3, dtype=xh.dtype, device=xh.device),
     )
 
 
@@ -564,10 +562,6 @@ def _assemble_second_order(T: torch.Tensor) -> torch.Tensor:
 _SECOND_ORDER_MAP = _assemble_second_order(torch.eye(36, dtype=torch.float64).view(36, 4, 9)).view(
     36, 36
 )
-
-
-def _hat(v: torch.Tensor) -> torch.Tensor:
-    return (v @ _HAT.to(v)).view(-1, 3, 3)
 
 
 def _stationarity_vjp(
@@ -741,9 +735,8 @@ def _rotation_log(R: torch.Tensor) -> torch.Tensor:
     exceeds 2 pi / 3 the axis from the symmetric part (that function's near-pi regime, with
     its sign convention at pi)."""
     hv_cos = torch.addmm(_COS_BIAS.to(R), R.flatten(1), _HALF_VEE_TRACE.to(R))
-    hv, cos = hv_cos.split_with_sizes(
-        [3, 1], 1
-    )  # vee(R - R^T) / 2 = sin(angle) axis, and cos(angle)
+    # vee(R - R^T) / 2 = sin(angle) axis, and cos(angle)
+    hv, cos = hv_cos.split_with_sizes([3, 1], 1)
     sin = torch.linalg.vector_norm(hv, dim=-1, keepdim=True)
     angle = torch.atan2(sin, cos)  # accurate over [0, pi]
     rvec = torch.where(sin > 0, angle / sin, 1.0) * hv  # (angle / sin(angle): 1 at angle 0)
@@ -845,26 +838,25 @@ def _levenberg_marquardt(
 
     Every line below is a batched op on tiny tensors, so the loop is written for few ops:
     they, not the arithmetic, are the cost at moderate N."""
-    x = xh
     prob = _prepare(xh, uv, K, w, rows)
     # the current state, and the trial state of a step (see _State)
-    st, new = _state(x), _state(x)
+    st, new = _state(xh), _state(xh)
     st.R.copy_(R)
     st.t.copy_(t)
     st.lam.fill_(1e-6)  # damping relative to diag(H); 0 = Gauss-Newton
     _linearize_into(prob, st)
     alive = is_finite(st.cost)  # not failed
-    wsum: torch.Tensor | float = float(x.shape[-1]) if w is None else w.sum(-1)
+    wsum: torch.Tensor | float = float(xh.shape[-1]) if w is None else w.sum(-1)
     # the decrement thresholds (B, 2) are rtol * cost + atol: below the first, undamped
     # Gauss-Newton polish (drives the gradient to round-off, which the implicit function
     # theorem needs); below the second, the sample is done
-    rtol = x.new_tensor([_POLISH_RTOL, _STOP_RTOL])
+    rtol = xh.new_tensor([_POLISH_RTOL, _STOP_RTOL])
     atol = (
-        x.new_tensor([1e-18 * wsum, 1e-24 * wsum])
+        xh.new_tensor([1e-18 * wsum, 1e-24 * wsum])
         if isinstance(wsum, float)
-        else wsum[:, None] * x.new_tensor([1e-18, 1e-24])
+        else wsum[:, None] * xh.new_tensor([1e-18, 1e-24])
     )
-    eye = torch.eye(6, dtype=x.dtype, device=x.device)
+    eye = torch.eye(6, dtype=xh.dtype, device=xh.device)
     stepped = False  # the rows were last written at new.Rt (else at st.Rt)
     for _ in range(max_iters + polish_iters):
         damp = st.diag.clamp_min(1e-12 * st.diag.amax(-1, keepdim=True)).mul_(st.lam_col)
