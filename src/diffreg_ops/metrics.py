@@ -20,6 +20,15 @@ Per image/cloud pair:
 RTE over the registered pairs only, as the reference), then over scenes, and prints the
 table in the layout of the paper's Table 1 (metrics as rows, scenes as columns, then the
 mean).
+
+The definitions above are ours. ``RegistrationEvaluator(protocol="2d3dmatr")`` and the
+keyword options it lists in :class:`EvaluationProtocol` reproduce the published ones
+(2D3D-MATR's ``eval.py`` on its ``vision3d`` library, whose numbers the papers' tables
+report): pixels without valid depth, or deeper than the dataset's depth limit, count as
+outliers in IR; PIR is the share of the *unique* predicted patch pairs that are
+ground-truth pairs (overlap :math:`> 0` on both sides); RRE is the arccos of the clipped
+trace; RRE/RTE of a scene where no pair registered are NaN, and so is their mean over
+scenes (reported with a note, never averaged away).
 """
 
 from __future__ import annotations
@@ -35,6 +44,7 @@ from ._checks import ShapeError, check_float, check_intrinsics, check_like, chec
 from .camera import backproject_pixels, rotation_angle_between, transform_points
 
 __all__ = [
+    "EvaluationProtocol",
     "RegistrationEvaluator",
     "SceneMetrics",
     "feature_matching_recall",
@@ -74,6 +84,17 @@ def _fraction(hits: torch.Tensor, counted: torch.Tensor, dtype: torch.dtype) -> 
     return (hits & counted).sum(-1).to(dtype) / n.clamp_min(1).to(dtype)
 
 
+InvalidDepth = Literal["exclude", "outlier"]
+RotationErrorMethod = Literal["angle", "clipped_trace"]
+_INVALID_DEPTH = ("exclude", "outlier")
+_RRE_METHODS = ("angle", "clipped_trace")
+
+
+def _check_choice(value: str, name: str, choices: tuple[str, ...]) -> None:
+    if value not in choices:
+        raise ValueError(f"{name}: expected one of {', '.join(map(repr, choices))}, got {value!r}")
+
+
 def inlier_ratio(
     points_3d: torch.Tensor,
     pixels: torch.Tensor,
@@ -84,14 +105,21 @@ def inlier_ratio(
     *,
     threshold: float = 0.05,
     valid: torch.Tensor | None = None,
+    invalid_depth: InvalidDepth = "exclude",
+    depth_limit: float | None = None,
 ) -> torch.Tensor:
     r"""Inlier ratio of 2-D/3-D correspondences under the ground-truth pose.
 
     A correspondence is an inlier when the point, moved to the camera frame by
     ``(R_gt, t_gt)``, is closer than ``threshold`` to its pixel back-projected with the
-    pixel's depth. Pixels with no valid depth (:math:`\le 0` or not finite) and entries
-    that ``valid`` marks False are excluded; a pair with no counted correspondence has
-    IR 0.
+    pixel's depth. A pixel's depth is invalid where it is :math:`\le 0`, not finite, or
+    beyond ``depth_limit``. With ``invalid_depth="exclude"`` (ours) such correspondences
+    leave both counts: the ratio is over the correspondences that can be checked. With
+    ``"outlier"`` (2D3D-MATR's ``eval.py``) they stay in the denominator and their pixel is
+    back-projected with depth 0, to the camera centre, as ``vision3d``'s ``back_project``
+    does: an outlier unless the point lies within ``threshold`` of the camera centre
+    (a non-finite depth is always an outlier). Entries that ``valid`` marks False never
+    count. A pair with no counted correspondence has IR 0.
 
     Args:
         points_3d: :math:`(B, M, 3)` matched points (world/cloud frame).
@@ -102,22 +130,34 @@ def inlier_ratio(
         t_gt: :math:`(B, 3)` ground-truth translations.
         threshold: inlier distance in metres (5 cm).
         valid: optional bool :math:`(B, M)`: real (not padded) correspondences.
+        invalid_depth: ``"exclude"`` or ``"outlier"`` (see above).
+        depth_limit: depths strictly beyond it (metres) are invalid (``None``: no limit;
+            2D3D-MATR uses 6 m).
 
     Returns:
         :math:`(B,)` inlier ratios in ``[0, 1]``.
 
     Raises:
         ShapeError: shapes that do not agree.
-        ValueError: non-float inputs, dtype/device mismatch, non-bool ``valid``.
+        ValueError: non-float inputs, dtype/device mismatch, non-bool ``valid``, an unknown
+            ``invalid_depth`` or a ``depth_limit`` that is not > 0.
 
     Example:
         >>> K = torch.tensor([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])
         >>> R, t = torch.eye(3)[None], torch.zeros(1, 3)
-        >>> p = torch.tensor([[[0.0, 0.0, 2.0], [0.5, 0.0, 2.0]]])
-        >>> uv = torch.tensor([[[320.0, 240.0], [320.0, 240.0]]])
-        >>> inlier_ratio(p, uv, torch.full((1, 2), 2.0), K, R, t)
+        >>> p = torch.tensor([[[0.0, 0.0, 2.0], [0.5, 0.0, 2.0], [0.0, 0.0, 7.0]]])
+        >>> uv = torch.tensor([[[320.0, 240.0], [320.0, 240.0], [320.0, 240.0]]])
+        >>> z = torch.tensor([[2.0, 2.0, 7.0]])
+        >>> inlier_ratio(p, uv, z, K, R, t)
+        tensor([0.6667])
+        >>> inlier_ratio(p, uv, z, K, R, t, depth_limit=6.0)
         tensor([0.5000])
+        >>> inlier_ratio(p, uv, z, K, R, t, invalid_depth="outlier", depth_limit=6.0)
+        tensor([0.3333])
     """
+    _check_choice(invalid_depth, "invalid_depth", _INVALID_DEPTH)
+    if depth_limit is not None and not depth_limit > 0:
+        raise ValueError(f"depth_limit: must be > 0 or None, got {depth_limit}")
     dims: dict[str, int] = {}
     check_shape(points_3d, "points_3d", ("B", "M", 3), dims)
     check_float(points_3d, "points_3d")
@@ -127,14 +167,20 @@ def inlier_ratio(
     check_like(pixel_depth, "pixel_depth", points_3d, "points_3d")
     _check_pose(R_gt, t_gt, ("R_gt", "t_gt"), dims, points_3d, "points_3d")
     check_intrinsics(K, dims["B"], points_3d, ref_name="points_3d")
-    counted = torch.isfinite(pixel_depth) & (pixel_depth > 0)
+    finite = torch.isfinite(pixel_depth)
+    has_depth = finite & (pixel_depth > 0)
+    if depth_limit is not None:
+        has_depth = has_depth & (pixel_depth <= depth_limit)
+    counted = has_depth if invalid_depth == "exclude" else torch.ones_like(has_depth)
     if valid is not None:
         _check_mask(valid, "valid", ("B", "M"), dims)
         counted = counted & valid
-    depth = torch.where(counted, pixel_depth, torch.ones_like(pixel_depth))
+    # "outlier": depth 0 puts the pixel at the camera centre, as the reference does
+    fill = 1.0 if invalid_depth == "exclude" else 0.0
+    depth = torch.where(has_depth, pixel_depth, torch.full_like(pixel_depth, fill))
     target = backproject_pixels(pixels, depth, K)
     residual = torch.linalg.vector_norm(transform_points(points_3d, R_gt, t_gt) - target, dim=-1)
-    return _fraction(residual < threshold, counted, points_3d.dtype)
+    return _fraction((residual < threshold) & finite, counted, points_3d.dtype)
 
 
 def feature_matching_recall(inlier_ratios: torch.Tensor, *, threshold: float = 0.1) -> torch.Tensor:
@@ -167,9 +213,18 @@ def _check_nonempty(x: torch.Tensor, name: str) -> None:
 
 
 def patch_inlier_ratio(
-    overlaps: torch.Tensor, *, threshold: float = 0.3, valid: torch.Tensor | None = None
+    overlaps: torch.Tensor,
+    *,
+    threshold: float = 0.3,
+    valid: torch.Tensor | None = None,
+    pair_indices: tuple[torch.Tensor, torch.Tensor] | None = None,
 ) -> torch.Tensor:
     """Fraction of predicted patch pairs whose ground-truth overlap exceeds ``threshold``.
+
+    Ours: ``overlaps`` is the smaller of the two sides' overlaps of each prediction and a
+    prediction counts as often as it is made. 2D3D-MATR's ``eval.py`` counts the
+    **unique** predicted pairs that are ground-truth pairs, i.e. whose overlap is
+    :math:`> 0` on both sides: ``threshold=0.0`` with ``pair_indices`` given.
 
     Args:
         overlaps: :math:`(B, P)` ground-truth overlap of each predicted patch pair (gather
@@ -177,17 +232,26 @@ def patch_inlier_ratio(
         threshold: 0.3 (strictly greater counts).
         valid: optional bool :math:`(B, P)`: real (not padded) predictions. A pair with
             no counted prediction has PIR 0.
+        pair_indices: optional ``(rows, cols)``, two integer :math:`(B, P)` tensors: the
+            image-patch and point-patch index of each prediction. When given, a patch pair
+            predicted more than once counts once.
 
     Returns:
         :math:`(B,)` ratios in ``[0, 1]``.
 
     Raises:
-        ShapeError: ``overlaps`` is not 2-D, or ``valid`` has another shape.
-        ValueError: non-float ``overlaps`` or non-bool ``valid``.
+        ShapeError: ``overlaps`` is not 2-D, or ``valid``/``pair_indices`` have another
+            shape.
+        ValueError: non-float ``overlaps``, non-bool ``valid``, non-integer or negative
+            ``pair_indices``, or a device mismatch.
 
     Example:
         >>> patch_inlier_ratio(torch.tensor([[0.9, 0.31, 0.3, 0.0]]))
         tensor([0.5000])
+        >>> rows, cols = torch.tensor([[0, 0, 1, 2]]), torch.tensor([[5, 5, 6, 7]])
+        >>> patch_inlier_ratio(torch.tensor([[0.2, 0.2, 0.6, 0.0]]), threshold=0.0,
+        ...                    pair_indices=(rows, cols))  # unique pairs (0,5) (1,6) (2,7)
+        tensor([0.6667])
     """
     dims: dict[str, int] = {}
     check_shape(overlaps, "overlaps", ("B", "P"), dims)
@@ -196,7 +260,39 @@ def patch_inlier_ratio(
     if valid is not None:
         _check_mask(valid, "valid", ("B", "P"), dims)
         counted = valid
+    if pair_indices is not None:
+        counted = _first_occurrence(pair_indices, counted, dims)
     return _fraction(overlaps > threshold, counted, overlaps.dtype)
+
+
+def _first_occurrence(
+    pair_indices: tuple[torch.Tensor, torch.Tensor], counted: torch.Tensor, dims: dict[str, int]
+) -> torch.Tensor:
+    """``counted``, restricted to the first counted prediction of each ``(row, col)`` pair."""
+    if not isinstance(pair_indices, tuple | list) or len(pair_indices) != 2:
+        raise ValueError("pair_indices: expected a (rows, cols) pair of tensors")
+    rows, cols = pair_indices
+    for x, name in ((rows, "pair_indices[0]"), (cols, "pair_indices[1]")):
+        check_shape(x, name, ("B", "P"), dims)
+        if x.dtype.is_floating_point or x.dtype.is_complex or x.dtype == torch.bool:
+            raise ValueError(f"{name}: expected an integer tensor, got dtype {x.dtype}")
+        if x.device != counted.device:
+            raise ValueError(f"{name}: device {x.device} does not match overlaps' device")
+        if x.numel() and int(x.min()) < 0:
+            raise ValueError(f"{name}: expected indices >= 0, got {int(x.min())}")
+    if dims["P"] == 0:
+        return counted
+    key = rows.long() * (int(cols.max()) + 1) + cols.long()
+    # entries that do not count get keys of their own, above every real one
+    own = torch.arange(dims["P"], device=key.device) + int(key.max()) + 1
+    key = torch.where(counted, key, own)
+    # sort each row's keys (stable: the first prediction of a pair stays first) and keep
+    # the entries whose key differs from the one before
+    sorted_key, order = torch.sort(key, dim=-1, stable=True)
+    first_sorted = torch.ones_like(sorted_key, dtype=torch.bool)
+    first_sorted[:, 1:] = sorted_key[:, 1:] != sorted_key[:, :-1]
+    first = torch.zeros_like(first_sorted).scatter_(-1, order, first_sorted)
+    return first & counted
 
 
 def registration_rmse(
@@ -207,12 +303,17 @@ def registration_rmse(
     t_gt: torch.Tensor,
     *,
     valid: torch.Tensor | None = None,
+    kind: Literal["rms", "mean_distance"] = "rms",
 ) -> torch.Tensor:
     r"""RMSE between the cloud moved by the estimated and by the ground-truth pose.
 
     :math:`\sqrt{\tfrac{1}{N} \sum_i \|T_{gt} p_i - T_{est} p_i\|^2}` over the whole input
-    cloud (or the points ``valid`` marks True). NaN where no point counts, or where the
-    estimate is not finite (a failed solve): such pairs fail :func:`registration_recall`.
+    cloud (or the points ``valid`` marks True), as ``vision3d`` and 2D3D-MATR's
+    ``eval.py`` compute it. ``kind="mean_distance"`` gives
+    :math:`\tfrac{1}{N} \sum_i \|T_{gt} p_i - T_{est} p_i\|` instead, which
+    GeoTransformer calls RMSE (never larger than the RMS). NaN where no point counts, or
+    where the estimate is not finite (a failed solve): such pairs fail
+    :func:`registration_recall`.
 
     Args:
         points: :math:`(B, N, 3)` the input cloud (world/cloud frame).
@@ -221,13 +322,15 @@ def registration_rmse(
         R_gt: :math:`(B, 3, 3)` ground-truth rotations.
         t_gt: :math:`(B, 3)` ground-truth translations.
         valid: optional bool :math:`(B, N)`: real (not padded) points.
+        kind: ``"rms"`` or ``"mean_distance"``.
 
     Returns:
         :math:`(B,)` RMSE in metres.
 
     Raises:
         ShapeError: shapes that do not agree.
-        ValueError: non-float inputs, dtype/device mismatch, non-bool ``valid``.
+        ValueError: non-float inputs, dtype/device mismatch, non-bool ``valid``, an unknown
+            ``kind``.
 
     Example:
         >>> p = torch.randn(1, 100, 3)
@@ -235,19 +338,23 @@ def registration_rmse(
         >>> registration_rmse(p, R, t + torch.tensor([[0.0, 0.0, 0.2]]), R, t)
         tensor([0.2000])
     """
+    _check_choice(kind, "kind", ("rms", "mean_distance"))
     dims: dict[str, int] = {}
     check_shape(points, "points", ("B", "N", 3), dims)
     check_float(points, "points")
     _check_pose(R_est, t_est, ("R_est", "t_est"), dims, points, "points")
     _check_pose(R_gt, t_gt, ("R_gt", "t_gt"), dims, points, "points")
-    sq = (transform_points(points, R_gt, t_gt) - transform_points(points, R_est, t_est)).square()
-    sq = sq.sum(-1)
+    diff = transform_points(points, R_gt, t_gt) - transform_points(points, R_est, t_est)
+    per_point = diff.square().sum(-1)
+    if kind == "mean_distance":
+        per_point = per_point.sqrt()
     if valid is None:
-        return sq.mean(-1).sqrt()
-    _check_mask(valid, "valid", ("B", "N"), dims)
-    total = torch.where(valid, sq, torch.zeros_like(sq)).sum(-1)
-    n = valid.sum(-1).to(sq.dtype)
-    return (total / n).sqrt()  # 0/0 = NaN where no point counts
+        mean = per_point.mean(-1)
+    else:
+        _check_mask(valid, "valid", ("B", "N"), dims)
+        total = torch.where(valid, per_point, torch.zeros_like(per_point)).sum(-1)
+        mean = total / valid.sum(-1).to(per_point.dtype)  # 0/0 = NaN where no point counts
+    return mean.sqrt() if kind == "rms" else mean
 
 
 def registration_recall(rmse: torch.Tensor, *, threshold: float = 0.1) -> torch.Tensor:
@@ -273,30 +380,45 @@ def registration_recall(rmse: torch.Tensor, *, threshold: float = 0.1) -> torch.
     return (rmse < threshold).to(rmse.dtype).mean()
 
 
-def relative_rotation_error(R_est: torch.Tensor, R_gt: torch.Tensor) -> torch.Tensor:
+def relative_rotation_error(
+    R_est: torch.Tensor, R_gt: torch.Tensor, *, method: RotationErrorMethod = "angle"
+) -> torch.Tensor:
     r"""Relative rotation error in degrees: the angle of :math:`R_{est}^\top R_{gt}`.
 
-    Equal to :math:`\arccos((\mathrm{tr}(R_{est}^\top R_{gt}) - 1) / 2)` (the reference
-    formula), computed with :func:`~diffreg_ops.rotation_angle_between`, which is accurate
-    near 0 and 180 degrees.
+    ``method="angle"`` (ours) computes it with :func:`~diffreg_ops.rotation_angle_between`
+    (``atan2`` of the skew part and the trace), accurate to round-off near 0 and 180
+    degrees; for a rotation it equals the reference formula below. ``"clipped_trace"`` is
+    the reference formula itself, as ``vision3d`` computes it:
+    :math:`\arccos(\mathrm{clip}((\mathrm{tr}(R_{est}^\top R_{gt}) - 1) / 2, -1, 1))`.
+    The two differ for estimates that are not quite orthonormal: where the trace exceeds
+    3 the clipped formula reads 0 degrees, whatever the skew part says.
 
     Args:
         R_est: :math:`(*, 3, 3)` estimated rotations.
         R_gt: :math:`(*, 3, 3)` ground-truth rotations.
+        method: ``"angle"`` or ``"clipped_trace"``.
 
     Returns:
         :math:`(*)` errors in degrees, in ``[0, 180]``.
 
     Raises:
         ShapeError: the last two dimensions are not ``(3, 3)``.
-        ValueError: non-float input or dtype/device mismatch.
+        ValueError: non-float input, dtype/device mismatch, or an unknown ``method``.
 
     Example:
         >>> R = diffreg_ops.axis_angle_to_matrix(torch.tensor([[0.0, 0.0, math.radians(10)]]))
         >>> round(relative_rotation_error(R, torch.eye(3)[None]).item(), 4)
         10.0
+        >>> round(relative_rotation_error(R, torch.eye(3)[None], method="clipped_trace").item(), 4)
+        10.0
     """
-    return rotation_angle_between(R_est, R_gt)
+    _check_choice(method, "method", _RRE_METHODS)
+    angle = rotation_angle_between(R_est, R_gt)  # also checks the inputs
+    if method == "angle":
+        return angle
+    M = R_est.transpose(-1, -2) @ R_gt
+    cos = 0.5 * (M.diagonal(dim1=-2, dim2=-1).sum(-1) - 1.0)
+    return torch.rad2deg(torch.arccos(cos.clamp(-1.0, 1.0)))
 
 
 def relative_translation_error(t_est: torch.Tensor, t_gt: torch.Tensor) -> torch.Tensor:
@@ -330,6 +452,74 @@ def relative_translation_error(t_est: torch.Tensor, t_gt: torch.Tensor) -> torch
     return torch.linalg.vector_norm(t_gt - t_est, dim=-1)
 
 
+ProtocolName = Literal["diffreg", "2d3dmatr"]
+_PROTOCOLS = ("diffreg", "2d3dmatr")
+
+
+class EvaluationProtocol(NamedTuple):
+    """The definitions an evaluation follows: keyword options of the metric functions and
+    the evaluator's aggregation.
+
+    Pass the fields to the per-pair functions (``inlier_ratio(..., invalid_depth=p.invalid_depth,
+    depth_limit=p.depth_limit)``, ``patch_inlier_ratio(..., threshold=p.pir_threshold,
+    pair_indices=... if p.pir_unique_pairs else None)``, ``relative_rotation_error(...,
+    method=p.rre_method)``); :class:`RegistrationEvaluator` applies ``scenes_without_errors``.
+    Build one with :meth:`named`.
+
+    Attributes:
+        name: ``"diffreg"`` (ours, the default) or ``"2d3dmatr"`` (the published one).
+        invalid_depth: :func:`inlier_ratio`'s ``invalid_depth``.
+        depth_limit: :func:`inlier_ratio`'s ``depth_limit`` (metres, or ``None``).
+        pir_threshold: :func:`patch_inlier_ratio`'s ``threshold``.
+        pir_unique_pairs: whether :func:`patch_inlier_ratio` gets ``pair_indices``.
+        rre_method: :func:`relative_rotation_error`'s ``method``.
+        scenes_without_errors: ``"skip"``: a scene where no pair registered is left out
+            of the mean RRE/RTE over scenes; ``"nan"``: that mean is NaN, as in
+            ``eval.py``.
+    """
+
+    name: str
+    invalid_depth: InvalidDepth
+    depth_limit: float | None
+    pir_threshold: float
+    pir_unique_pairs: bool
+    rre_method: RotationErrorMethod
+    scenes_without_errors: Literal["skip", "nan"]
+
+    @classmethod
+    def named(
+        cls, name: ProtocolName = "diffreg", *, depth_limit: float | None = None
+    ) -> EvaluationProtocol:
+        """The protocol called ``name``.
+
+        ``"diffreg"``: our definitions (IR over the pixels with valid depth, PIR as the
+        share of predictions with overlap > 0.3, exact RRE, never-registered scenes left
+        out of the mean RRE/RTE with a note). ``"2d3dmatr"``: 2D3D-MATR's ``eval.py``
+        (invalid or too-far depths are IR outliers, with a 6 m depth limit unless
+        ``depth_limit`` says otherwise; PIR over the unique predicted pairs that are
+        ground-truth pairs, overlap > 0 on both sides; clipped-trace RRE; NaN RRE/RTE
+        means).
+
+        Args:
+            name: ``"diffreg"`` or ``"2d3dmatr"``.
+            depth_limit: override the protocol's depth limit (metres).
+
+        Raises:
+            ValueError: an unknown ``name`` or a ``depth_limit`` that is not > 0.
+
+        Example:
+            >>> EvaluationProtocol.named("2d3dmatr").depth_limit
+            6.0
+        """
+        _check_choice(name, "protocol", _PROTOCOLS)
+        if depth_limit is not None and not depth_limit > 0:
+            raise ValueError(f"depth_limit: must be > 0 or None, got {depth_limit}")
+        if name == "2d3dmatr":
+            limit = 6.0 if depth_limit is None else float(depth_limit)
+            return cls(name, "outlier", limit, 0.0, True, "clipped_trace", "nan")
+        return cls(name, "exclude", depth_limit, 0.3, False, "angle", "skip")
+
+
 class SceneMetrics(NamedTuple):
     """Aggregated metrics of one scene (or the mean over scenes).
 
@@ -351,6 +541,13 @@ def _nanmean(values: Sequence[float]) -> float:
     return sum(kept) / len(kept) if kept else math.nan
 
 
+def _mean(values: Sequence[float]) -> float:
+    return sum(values) / len(values) if values else math.nan
+
+
+_Row = tuple[float, float, float, float, float]  # PIR, IR, RMSE, RRE, RTE of one pair
+
+
 class RegistrationEvaluator:
     """Collects per-pair results, averages them per scene, then over scenes.
 
@@ -359,15 +556,25 @@ class RegistrationEvaluator:
     ``rmse_threshold``; RRE and RTE the means over the **registered** pairs (RMSE below
     the threshold), as the reference evaluation does (``errors_over="all"`` averages them
     over every pair with finite errors instead). Over scenes: the mean of the per-scene
-    values (scenes where a value is NaN are left out of that value's mean).
+    values. A scene where no pair registered has no RRE/RTE: under our protocol it is
+    left out of their mean over scenes, under ``protocol="2d3dmatr"`` that mean is NaN,
+    as ``eval.py`` computes it; either way :meth:`table` says so under the table. PIR is
+    averaged over the scenes that were given one.
+
+    The per-pair values are computed by the metric functions of this module; pass them
+    the options of :attr:`protocol` (see :class:`EvaluationProtocol`).
 
     Args:
         fmr_threshold: inlier-ratio threshold of FMR (0.1).
         rmse_threshold: RMSE threshold of RR in metres (0.1).
-        errors_over: ``"registered"`` or ``"all"``.
+        errors_over: ``"registered"`` or ``"all"`` (not with ``protocol="2d3dmatr"``).
+        protocol: ``"diffreg"`` (ours), ``"2d3dmatr"`` (the published definitions), or an
+            :class:`EvaluationProtocol`.
+        depth_limit: override the protocol's IR depth limit (metres; with a protocol name).
 
     Raises:
-        ValueError: an unknown ``errors_over``.
+        ValueError: an unknown ``errors_over`` or ``protocol``, ``errors_over="all"``
+            with the 2D3D-MATR protocol, or a bad ``depth_limit``.
 
     Example:
         >>> ev = RegistrationEvaluator()
@@ -386,6 +593,19 @@ class RegistrationEvaluator:
         RR (%)      50.0 100.0   75.0
         RRE (deg)   1.00  2.00   1.50
         RTE (m)    0.030 0.050  0.040
+        >>> ev = RegistrationEvaluator(protocol="2d3dmatr")
+        >>> ev.add("chess", inlier_ratio=0.5, rmse=0.02, rre=1.0, rte=0.03)
+        >>> ev.add("fire", inlier_ratio=0.05, rmse=0.3, rre=20.0, rte=0.5)
+        >>> print(ev.table())  # doctest: +NORMALIZE_WHITESPACE
+        Metric     chess  fire  Mean
+        Pairs          1     1     2
+        PIR (%)        -     -     -
+        IR (%)      50.0   5.0  27.5
+        FMR (%)    100.0   0.0  50.0
+        RR (%)     100.0   0.0  50.0
+        RRE (deg)   1.00   nan   nan
+        RTE (m)    0.030   nan   nan
+        RRE/RTE: nan: no pair registered in fire; eval.py's mean over scenes is then nan too
     """
 
     _ERRORS_OVER = ("registered", "all")
@@ -396,15 +616,28 @@ class RegistrationEvaluator:
         fmr_threshold: float = 0.1,
         rmse_threshold: float = 0.1,
         errors_over: Literal["registered", "all"] = "registered",
+        protocol: ProtocolName | EvaluationProtocol = "diffreg",
+        depth_limit: float | None = None,
     ) -> None:
         if errors_over not in self._ERRORS_OVER:
             raise ValueError(
                 f"errors_over: expected one of 'registered', 'all', got {errors_over!r}"
             )
+        if isinstance(protocol, EvaluationProtocol):
+            if depth_limit is not None:
+                raise ValueError("depth_limit: give it to EvaluationProtocol.named, not here")
+            self.protocol = protocol
+        else:
+            self.protocol = EvaluationProtocol.named(protocol, depth_limit=depth_limit)
+        if self.protocol.scenes_without_errors == "nan" and errors_over != "registered":
+            raise ValueError(
+                f"errors_over: the {self.protocol.name!r} protocol averages RRE/RTE over the "
+                f"registered pairs; got {errors_over!r}"
+            )
         self.fmr_threshold = fmr_threshold
         self.rmse_threshold = rmse_threshold
         self.errors_over = errors_over
-        self._pairs: dict[str, list[tuple[float, float, float, float, float]]] = {}
+        self._pairs: dict[str, list[_Row]] = {}
 
     def reset(self) -> None:
         """Forget every pair added so far."""
@@ -462,7 +695,7 @@ class RegistrationEvaluator:
         """The scene names, in the order they were first added."""
         return list(self._pairs)
 
-    def _scene(self, rows: list[tuple[float, float, float, float, float]]) -> SceneMetrics:
+    def _scene(self, rows: list[_Row]) -> SceneMetrics:
         pir = _nanmean([r[0] for r in rows])
         ir = [r[1] for r in rows]
         registered = [r[2] < self.rmse_threshold for r in rows]
@@ -487,22 +720,40 @@ class RegistrationEvaluator:
     def summary(self) -> SceneMetrics:
         """The mean of the per-scene metrics (``num_pairs`` is the total).
 
+        RRE/RTE: under the ``"2d3dmatr"`` protocol NaN when a scene has none (no pair
+        registered), as ``eval.py`` computes it; otherwise the mean over the scenes that
+        have them. :meth:`scenes_without_errors` names those scenes.
+
         Raises:
             ValueError: no pair has been added.
         """
         scenes = list(self.per_scene().values())
         if not scenes:
             raise ValueError("RegistrationEvaluator: no pair has been added")
+        errors = _mean if self.protocol.scenes_without_errors == "nan" else _nanmean
         return SceneMetrics(
-            sum(s.num_pairs for s in scenes),
-            *(_nanmean([s[k] for s in scenes]) for k in range(1, len(SceneMetrics._fields))),
+            num_pairs=sum(s.num_pairs for s in scenes),
+            patch_inlier_ratio=_nanmean([s.patch_inlier_ratio for s in scenes]),
+            inlier_ratio=_mean([s.inlier_ratio for s in scenes]),
+            feature_matching_recall=_mean([s.feature_matching_recall for s in scenes]),
+            registration_recall=_mean([s.registration_recall for s in scenes]),
+            rre=errors([s.rre for s in scenes]),
+            rte=errors([s.rte for s in scenes]),
         )
+
+    def scenes_without_errors(self) -> list[str]:
+        """The scenes with no RRE/RTE (no registered pair, or, with ``errors_over="all"``,
+        no pair with finite errors)."""
+        return [n for n, m in self.per_scene().items() if math.isnan(m.rre) or math.isnan(m.rte)]
 
     def table(self, *, fmt: Literal["text", "markdown"] = "text") -> str:
         """The results as a table: metrics as rows; the scenes, then the mean, as columns.
 
         Fractions are printed in percent with one decimal, RRE in degrees with two and
-        RTE in metres with three; ``-`` where a value is NaN.
+        RTE in metres with three; ``-`` where there is nothing to show (PIR never given,
+        RRE/RTE of a scene without registered pairs under our protocol), ``nan`` where the
+        ``"2d3dmatr"`` protocol's value is NaN. When a scene has no RRE/RTE, a line under
+        the table names it and says what the mean over scenes did with it.
 
         Args:
             fmt: ``"text"`` (aligned columns) or ``"markdown"``.
@@ -513,6 +764,7 @@ class RegistrationEvaluator:
         if fmt not in ("text", "markdown"):
             raise ValueError(f"fmt: expected one of 'text', 'markdown', got {fmt!r}")
         columns = {**self.per_scene(), "Mean": self.summary()}
+        nan_shown = self.protocol.scenes_without_errors == "nan"
         specs = [
             ("Pairs", "num_pairs", "{:d}", 1.0),
             ("PIR (%)", "patch_inlier_ratio", "{:.1f}", 100.0),
@@ -526,17 +778,19 @@ class RegistrationEvaluator:
         body = []
         for label, field, form, scale in specs:
             cells = [label]
+            missing = "nan" if nan_shown and field in ("rre", "rte") else "-"
             for m in columns.values():
                 v = getattr(m, field)
                 if isinstance(v, int):
                     cells.append(form.format(v))
                 else:
-                    cells.append("-" if math.isnan(v) else form.format(v * scale))
+                    cells.append(missing if math.isnan(v) else form.format(v * scale))
             body.append(cells)
+        notes = self._notes()
         if fmt == "markdown":
             lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
             lines += ["| " + " | ".join(row) + " |" for row in body]
-            return "\n".join(lines)
+            return "\n".join(lines + (["", *notes] if notes else []))
         widths = [max(len(r[i]) for r in [header, *body]) for i in range(len(header))]
 
         def line(cells: list[str]) -> str:
@@ -544,7 +798,17 @@ class RegistrationEvaluator:
             rest = [c.rjust(w) for c, w in zip(cells[1:], widths[1:], strict=True)]
             return " ".join([first, *rest])
 
-        return "\n".join(line(r) for r in [header, *body])
+        return "\n".join([line(r) for r in [header, *body]] + notes)
+
+    def _notes(self) -> list[str]:
+        missing = self.scenes_without_errors()
+        if not missing:
+            return []
+        names = ", ".join(missing)
+        why = "no pair registered" if self.errors_over == "registered" else "no finite errors"
+        if self.protocol.scenes_without_errors == "nan":
+            return [f"RRE/RTE: nan: {why} in {names}; eval.py's mean over scenes is then nan too"]
+        return [f"RRE/RTE: {why} in {names}; the mean is over the other scenes"]
 
     def print_table(
         self, *, fmt: Literal["text", "markdown"] = "text", file: TextIO | None = None
