@@ -661,3 +661,335 @@ def test_nan_distance_only_affects_its_sample() -> None:
     per = dro.circle_loss(d, pos, neg, reduction="none")
     assert math.isnan(per[0].item())
     torch.testing.assert_close(per[1], dro.circle_loss(dist[1], pos[1], neg[1]))
+
+
+# --- masking="shifted": vision3d / GeoTransformer's circle loss, 2D3D-MATR's coarse masks ---
+
+
+def shifted_reference_circle_loss(
+    dist: torch.Tensor,
+    pos: torch.Tensor,
+    neg: torch.Tensor,
+    pos_scales: torch.Tensor | None = None,
+    neg_scales: torch.Tensor | None = None,
+    pos_margin: float = 0.1,
+    neg_margin: float = 1.4,
+    pos_optimal: float = 0.1,
+    neg_optimal: float = 1.4,
+    log_scale: float = 24.0,
+) -> torch.Tensor:
+    """The references' loss on one (M, N) matrix, restated from their documented
+    behaviour, one row and one column at a time: the masks enter the detached weights as a
+    1e5 shift of the distance, the log-sum-exps take the whole row (column), softplus is
+    torch's, and the loss is the mean of the mean row loss and the mean column loss over
+    the rows (columns) with a positive and a negative (NaN when there are none)."""
+    g = log_scale
+    sp = torch.ones_like(dist) if pos_scales is None else pos_scales
+    sn = torch.ones_like(dist) if neg_scales is None else neg_scales
+
+    def line(
+        d: torch.Tensor, p: torch.Tensor, n: torch.Tensor, a: torch.Tensor, b: torch.Tensor
+    ) -> torch.Tensor:
+        wp = (torch.relu(d - 1e5 * (~p).double() - pos_optimal) * a).detach()
+        wn = (torch.relu(neg_optimal - (d + 1e5 * (~n).double())) * b).detach()
+        z = torch.logsumexp(g * (d - pos_margin) * wp, 0) + torch.logsumexp(
+            g * (neg_margin - d) * wn, 0
+        )
+        return F.softplus(z) / g
+
+    def direction(
+        d: torch.Tensor, p: torch.Tensor, n: torch.Tensor, a: torch.Tensor, b: torch.Tensor
+    ) -> torch.Tensor:
+        losses = [
+            line(d[i], p[i], n[i], a[i], b[i])
+            for i in range(d.shape[0])
+            if p[i].any() and n[i].any()
+        ]
+        return torch.stack(losses).mean() if losses else torch.tensor(math.nan, dtype=d.dtype)
+
+    return (direction(dist, pos, neg, sp, sn) + direction(dist.T, pos.T, neg.T, sp.T, sn.T)) / 2
+
+
+@pytest.mark.parametrize("scales", ["none", "pos", "both"])
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_shifted_circle_loss_equals_the_reference(scales: str, seed: int) -> None:
+    dist, pos, neg = random_problem(1, 9, 11, seed=seed)
+    pos[0, 0] = False  # a row without a positive: it does not count
+    g = torch.Generator().manual_seed(seed + 10)
+    sp = torch.rand(9, 11, generator=g, dtype=torch.float64) if scales != "none" else None
+    sn = torch.rand(9, 11, generator=g, dtype=torch.float64) if scales == "both" else None
+    x = dist[0].clone().requires_grad_()
+    ours = dro.circle_loss(x, pos[0], neg[0], pos_scales=sp, neg_scales=sn, masking="shifted")
+    y = dist[0].clone().requires_grad_()
+    ref = shifted_reference_circle_loss(y, pos[0], neg[0], sp, sn)
+    torch.testing.assert_close(ours, ref, rtol=1e-12, atol=0)
+    torch.testing.assert_close(
+        torch.autograd.grad(ours, x)[0], torch.autograd.grad(ref, y)[0], rtol=1e-10, atol=1e-15
+    )
+
+
+def test_shifted_circle_loss_options_and_double_backward() -> None:
+    dist, pos, neg = random_problem(1, 6, 8, seed=5)
+    opts = {
+        "pos_margin": 0.3,
+        "neg_margin": 1.1,
+        "pos_optimal": -0.2,
+        "neg_optimal": 1.6,
+        "log_scale": 10.0,
+    }
+    v = torch.randn(6, 8, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+
+    def value_grad_hvp(fn: object) -> tuple[torch.Tensor, ...]:
+        x = dist[0].clone().requires_grad_()
+        loss = fn(x)  # type: ignore[operator]
+        (g,) = torch.autograd.grad(loss, x, create_graph=True)
+        return loss, g, torch.autograd.grad((g * v).sum(), x)[0]
+
+    ours = value_grad_hvp(lambda x: dro.circle_loss(x, pos[0], neg[0], masking="shifted", **opts))
+    ref = value_grad_hvp(lambda x: shifted_reference_circle_loss(x, pos[0], neg[0], **opts))
+    for a, b in zip(ours, ref, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-14)
+
+
+@pytest.mark.parametrize("scales", [False, True])
+def test_shifted_circle_loss_gradcheck(scales: bool) -> None:
+    # the weights are stop-gradient by definition: the differentiable path is the loss at
+    # fixed weights, which is what autograd differentiates and gradcheck can check
+    dist, pos, neg = random_problem(2, 4, 5, seed=6)
+    sp = torch.rand(2, 4, 5, dtype=torch.float64, generator=torch.Generator().manual_seed(1))
+    prm = losses_module._CircleParams(0.1, 1.4, 0.1, 1.4, 24.0)
+    w_p, w_n = losses_module._shifted_weights(dist, pos, neg, sp if scales else None, None, prm)
+    assert (w_p > 0).any() and (w_n > 0).any()
+
+    def fn(x: torch.Tensor) -> torch.Tensor:
+        return losses_module._shifted_circle_per_sample(x, pos, neg, w_p, w_n, prm)[0]
+
+    assert gradcheck(fn, (dist,))
+    assert torch.autograd.gradgradcheck(fn, (dist.clone().requires_grad_(),))
+    # circle_loss(masking="shifted") differentiates exactly this path
+    x = dist.clone().requires_grad_()
+    loss = dro.circle_loss(
+        x, pos, neg, pos_scales=sp if scales else None, masking="shifted", reduction="sum"
+    )
+    y = dist.clone().requires_grad_()
+    torch.testing.assert_close(
+        torch.autograd.grad(loss, x)[0], torch.autograd.grad(fn(y).sum(), y)[0]
+    )
+
+
+def test_shifted_coarse_path_gradcheck() -> None:
+    f2, f3, o2, o3 = _coarse_problem(3)
+    lo = torch.minimum(o2, o3)
+    pos, neg = lo > 0.3, lo < 0.2
+    prm = losses_module._CircleParams(0.1, 1.4, 0.1, 1.4, 40.0)
+    d0 = losses_module._feature_distance(f2, f3, squared=False, eps=1e-8)
+    w_p, w_n = losses_module._shifted_weights(
+        d0[None], pos[None], neg[None], lo.sqrt()[None] * pos[None], None, prm
+    )
+
+    def fn(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+        d = losses_module._feature_distance(a, b, squared=False, eps=1e-8)
+        return losses_module._shifted_circle_per_sample(
+            d[None], pos[None], neg[None], w_p, w_n, prm
+        )[0]
+
+    assert gradcheck(fn, (f2, f3))
+    a, b = f2.clone().requires_grad_(), f3.clone().requires_grad_()
+    loss = dro.coarse_circle_loss(a, b, o2, o3, masking="shifted")
+    a2, b2 = f2.clone().requires_grad_(), f3.clone().requires_grad_()
+    ref = fn(a2, b2)[0]
+    torch.testing.assert_close(loss, ref)
+    for u, w in zip(
+        torch.autograd.grad(loss, (a, b)), torch.autograd.grad(ref, (a2, b2)), strict=True
+    ):
+        torch.testing.assert_close(u, w)
+
+
+def test_shifted_circle_loss_has_the_masked_floor() -> None:
+    # perfect separation: every weight is 0, so every logit is 0 and each whole-row
+    # log-sum-exp is log N: the loss is log(1 + N^2) / g (0.38 for N = 96, g = 24)
+    N = 96
+    pos = torch.eye(N, dtype=torch.bool)
+    dist = torch.where(pos, 0.05, 1.5).double()
+    shifted = dro.circle_loss(dist, pos, ~pos, masking="shifted")
+    assert shifted.item() == pytest.approx(math.log(1 + N**2) / 24, rel=1e-6)
+    assert shifted.item() == pytest.approx(0.380, abs=5e-4)
+    strict = dro.circle_loss(dist, pos, ~pos)
+    assert strict.item() == pytest.approx(math.log(1 + 1 * (N - 1)) / 24, rel=1e-12)
+
+
+def test_shifted_circle_loss_far_non_positive_leaks_in() -> None:
+    dist, pos, neg = random_problem(1, 5, 6, seed=7)
+    dist, pos, neg = dist[0], pos[0], neg[0]
+    pos[:, 0], neg[:, 0] = True, False
+    pos[2, 3], neg[2, 3] = False, False  # ignored ...
+    far = dist.clone()
+    far[2, 3] = 2e5  # ... but beyond the shift
+    x = far.clone().requires_grad_()
+    loss = dro.circle_loss(x, pos, neg, masking="shifted")
+    (grad,) = torch.autograd.grad(loss, x)
+    ref = shifted_reference_circle_loss(far, pos, neg)
+    torch.testing.assert_close(loss, ref, rtol=1e-12, atol=0)
+    assert grad[2, 3] > 0  # it is pushed like a positive
+    near = dro.circle_loss(dist, pos, neg, masking="shifted")
+    assert loss > near + 1e3
+    # strict: an ignored entry never matters
+    torch.testing.assert_close(dro.circle_loss(far, pos, neg), dro.circle_loss(dist, pos, neg))
+
+
+def test_shifted_circle_loss_without_valid_rows_reports_instead_of_nan() -> None:
+    dist, _, neg = random_problem(1, 4, 5, seed=8)
+    dist, neg = dist[0], neg[0]
+    no_pos = torch.zeros(4, 5, dtype=torch.bool)
+    assert math.isnan(shifted_reference_circle_loss(dist, no_pos, neg).item())  # the reference
+    x = dist.clone().requires_grad_()
+    loss = dro.circle_loss(x, no_pos, neg, masking="shifted")
+    (grad,) = torch.autograd.grad(loss, x)
+    assert loss.item() == 0.0 and (grad == 0).all()
+    # one row only: columns have a positive or a negative, never both (the reference: NaN)
+    one = torch.tensor([[0.3, 1.0, 0.2]], dtype=torch.float64)
+    p, n = torch.tensor([[True, False, False]]), torch.tensor([[False, True, True]])
+    assert math.isnan(shifted_reference_circle_loss(one, p, n).item())
+    rows_only = dro.circle_loss(one, p, n, masking="shifted")
+    g = 24.0
+    z = torch.logsumexp(g * (one - 0.1) * (one - 0.1).clamp_min(0) * p, -1) + torch.logsumexp(
+        g * (1.4 - one) * (1.4 - one).clamp_min(0) * n, -1
+    )
+    torch.testing.assert_close(rows_only, (F.softplus(z) / g)[0])
+    empty = dro.circle_loss(
+        torch.zeros(0, 3, dtype=torch.float64),
+        torch.zeros(0, 3, dtype=torch.bool),
+        torch.zeros(0, 3, dtype=torch.bool),
+        masking="shifted",
+    )
+    assert empty.item() == 0.0
+
+
+def test_shifted_circle_loss_batched_dtypes_and_module(dtype: torch.dtype) -> None:
+    dist, pos, neg = random_problem(3, 7, 6, seed=9)
+    per = dro.circle_loss(dist.to(dtype), pos, neg, masking="shifted", reduction="none")
+    assert per.dtype == dtype and per.shape == (3,)
+    ref = torch.stack([shifted_reference_circle_loss(dist[b], pos[b], neg[b]) for b in range(3)])
+    tol = {"rtol": 1e-12, "atol": 0.0} if dtype == torch.float64 else {"rtol": 1e-5, "atol": 1e-6}
+    torch.testing.assert_close(per, ref.to(dtype), **tol)
+    mean = dro.circle_loss(dist.to(dtype), pos, neg, masking="shifted")
+    torch.testing.assert_close(mean, per.mean())
+    mod = dro.CircleLoss(reduction="none", masking="shifted")
+    assert mod.masking == "shifted"
+    torch.testing.assert_close(mod(dist.to(dtype), pos, neg), per)
+
+
+def test_shifted_against_strict_on_a_case() -> None:
+    """The docs' circle-loss row: the two maskings on a nearly separated 64 x 64 case
+    (positives at 0.1-0.5, negatives at 1.0-1.6, as late in training)."""
+    g = torch.Generator().manual_seed(0)
+    r = torch.rand(64, 64, generator=g)
+    pos, neg = r < 0.05, r > 0.4
+    u = torch.rand(64, 64, generator=g, dtype=torch.float64)
+    dist = torch.where(pos, 0.1 + 0.4 * u, 1.0 + 0.6 * u)
+    x = dist.clone().requires_grad_()
+    strict = dro.circle_loss(x, pos, neg)
+    (g_strict,) = torch.autograd.grad(strict, x)
+    y = dist.clone().requires_grad_()
+    shifted = dro.circle_loss(y, pos, neg, masking="shifted")
+    (g_shifted,) = torch.autograd.grad(shifted, y)
+    # the masked e^0 terms raise the value and dilute the gradient on the positives
+    assert (shifted / strict - 1).item() == pytest.approx(0.226, abs=1e-3)
+    ratio = (g_strict[pos].abs().sum() / g_shifted[pos].abs().sum()).item()
+    assert ratio == pytest.approx(3.15, abs=0.01)
+
+
+def test_shifted_coarse_circle_loss_equals_2d3dmatr(dtype: torch.dtype) -> None:
+    f2, f3, o2, o3 = _coarse_problem(4)
+    a = f2.clone().requires_grad_()
+    loss = dro.coarse_circle_loss(a, f3, o2, o3, masking="shifted")
+    # 2D3D-MATR: min overlaps scattered at the ground-truth pairs, positives min > 0.3 with
+    # scale sqrt(min), negatives min < 0.2, distance sqrt(2 - 2 cos + 1e-8) of unit features
+    lo = torch.minimum(o2, o3)
+    pos, neg = lo > 0.3, lo < 0.2
+    b = f2.clone().requires_grad_()
+    d = torch.sqrt(2 - 2 * F.normalize(b, dim=-1) @ F.normalize(f3, dim=-1).T + 1e-8)
+    ref = shifted_reference_circle_loss(
+        d, pos, neg, pos_scales=torch.sqrt(lo * pos), log_scale=40.0
+    )
+    torch.testing.assert_close(loss, ref, rtol=1e-12, atol=0)
+    torch.testing.assert_close(
+        torch.autograd.grad(loss, a)[0], torch.autograd.grad(ref, b)[0], rtol=1e-10, atol=1e-14
+    )
+    low = dro.coarse_circle_loss(
+        f2.to(dtype), f3.to(dtype), o2.to(dtype), o3.to(dtype), masking="shifted"
+    )
+    assert low.dtype == dtype
+    torch.testing.assert_close(
+        low,
+        ref.detach().to(dtype),
+        **(
+            {"rtol": 1e-12, "atol": 0.0} if dtype == torch.float64 else {"rtol": 1e-5, "atol": 1e-6}
+        ),
+    )
+    mod = dro.CoarseCircleLoss(masking="shifted")
+    torch.testing.assert_close(mod(f2, f3, o2, o3), loss.detach())
+
+
+def test_coarse_negatives_from_the_smaller_overlap() -> None:
+    """The docs' coarse-negatives row: 2D3D-MATR's negatives test the smaller overlap, so
+    pairs where only one side overlaps little are negatives too."""
+    g = torch.Generator().manual_seed(0)
+    M, N = 64, 48
+    o2 = torch.where(torch.rand(M, N, generator=g) < 0.3, torch.rand(M, N, generator=g), 0.0)
+    o3 = torch.where(o2 > 0, torch.rand(M, N, generator=g), 0.0)  # ground-truth pairs only
+    lo, hi = torch.minimum(o2, o3), torch.maximum(o2, o3)
+    ours, theirs = hi < 0.2, lo < 0.2
+    assert (ours & ~theirs).sum().item() == 0  # theirs is a superset
+    assert (theirs.sum() - ours.sum()).item() == 293  # of 3072 pairs; ours: 2194
+    # the loss sees them: "shifted" differs from the strict loss on its own masks exactly
+    # by those negatives
+    f2 = torch.randn(M, 8, generator=g, dtype=torch.float64)
+    f3 = torch.randn(N, 8, generator=g, dtype=torch.float64)
+    d = losses_module._feature_distance(f2, f3, squared=False, eps=1e-8)
+    scales = torch.sqrt(lo * (lo > 0.3)).double()
+    shifted = dro.coarse_circle_loss(f2, f3, o2.double(), o3.double(), masking="shifted")
+    with_theirs = dro.circle_loss(
+        d, lo > 0.3, theirs, pos_scales=scales, log_scale=40.0, masking="shifted"
+    )
+    with_ours = dro.circle_loss(
+        d, lo > 0.3, ours, pos_scales=scales, log_scale=40.0, masking="shifted"
+    )
+    torch.testing.assert_close(shifted, with_theirs)
+    assert (shifted - with_ours).abs().item() > 1e-3
+
+
+def test_shifted_fine_circle_loss() -> None:
+    f2, f3, pixels, depth, points, R, t = _fine_problem(0)
+    pos, neg = _fine_masks_by_loop(pixels, depth, points, R, t)
+    a = f2.clone().requires_grad_()
+    loss = dro.fine_circle_loss(
+        a, f3, pixels, depth, points, K_TEST, R, t, reduction="none", masking="shifted"
+    )
+    b = f2.clone().requires_grad_()
+    d = 2 - 2 * F.normalize(b, dim=-1) @ F.normalize(f3, dim=-1).mT  # 2D3D-MATR's squared distance
+    ref = torch.stack([shifted_reference_circle_loss(d[k], pos[k], neg[k]) for k in range(2)])
+    torch.testing.assert_close(loss, ref, rtol=1e-12, atol=0)
+    torch.testing.assert_close(
+        torch.autograd.grad(loss.sum(), a)[0],
+        torch.autograd.grad(ref.sum(), b)[0],
+        rtol=1e-10,
+        atol=1e-14,
+    )
+    mod = dro.FineCircleLoss(reduction="none", masking="shifted")
+    torch.testing.assert_close(mod(f2, f3, pixels, depth, points, K_TEST, R, t), loss.detach())
+
+
+def test_masking_errors() -> None:
+    dist, pos, neg = random_problem(1, 3, 3, seed=0)
+    with pytest.raises(ValueError, match="masking: expected one of 'strict', 'shifted'"):
+        dro.circle_loss(dist, pos, neg, masking="masked")  # type: ignore[arg-type]
+    f2, f3, o2, o3 = _coarse_problem(0)
+    with pytest.raises(ValueError, match="masking"):
+        dro.coarse_circle_loss(f2, f3, o2, o3, masking="shift")  # type: ignore[arg-type]
+    g2, g3, pixels, depth, points, R, t = _fine_problem(0)
+    with pytest.raises(ValueError, match="masking"):
+        dro.fine_circle_loss(g2, g3, pixels, depth, points, K_TEST, R, t, masking="")  # type: ignore[arg-type]
+    for cls in (dro.CircleLoss, dro.CoarseCircleLoss, dro.FineCircleLoss):
+        with pytest.raises(ValueError, match="masking"):
+            cls(masking="none")  # type: ignore[call-arg, arg-type]

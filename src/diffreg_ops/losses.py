@@ -22,6 +22,10 @@ columns; the loss is the mean of the row mean and the column mean, each over the
 
 :func:`circle_loss` is the general op; :func:`coarse_circle_loss` (patch overlaps) and
 :func:`fine_circle_loss` (pixel-point pairs) build the masks with the paper's settings.
+``masking="shifted"`` on all three reproduces the reference implementations instead
+(vision3d / GeoTransformer's whole-row log-sum-exps with the masks folded into the weights
+by a :math:`\pm 10^5` shift, and 2D3D-MATR's coarse masks), for comparing with published
+loss values.
 :func:`offset_loss` supervises the offsets predicted by Deformable Correspondence Tuning.
 """
 
@@ -55,7 +59,11 @@ __all__ = [
 ]
 
 Reduction = Literal["mean", "sum", "none"]
+Masking = Literal["strict", "shifted"]
 _REDUCTIONS = ("mean", "sum", "none")
+_MASKINGS = ("strict", "shifted")
+# the references push the weights of masked entries to 0 with this shift of the distance
+_REFERENCE_SHIFT = 1e5
 _POS_SCALES = ("sqrt", "linear", "none")
 
 
@@ -367,6 +375,55 @@ def _circle_per_sample_autograd(
     return loss, counted
 
 
+def _shifted_weights(
+    x: torch.Tensor,
+    pos: torch.Tensor,
+    neg: torch.Tensor,
+    pos_scales: torch.Tensor | None,
+    neg_scales: torch.Tensor | None,
+    prm: _CircleParams,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The references' stop-gradient weights: the masks enter as a shift of the distance,
+    so a masked entry gets weight 0 unless its distance exceeds the shift."""
+    xd = x.detach()
+    w_p = (xd - _REFERENCE_SHIFT * (~pos).to(xd.dtype) - prm.pos_optimal).clamp_min(0.0)
+    w_n = (prm.neg_optimal - (xd + _REFERENCE_SHIFT * (~neg).to(xd.dtype))).clamp_min(0.0)
+    if pos_scales is not None:
+        w_p = w_p * pos_scales
+    if neg_scales is not None:
+        w_n = w_n * neg_scales
+    return w_p, w_n
+
+
+def _shifted_circle_per_sample(
+    x: torch.Tensor,
+    pos: torch.Tensor,
+    neg: torch.Tensor,
+    w_p: torch.Tensor,
+    w_n: torch.Tensor,
+    prm: _CircleParams,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-sample loss :math:`(B,)` of ``masking="shifted"`` for given (constant) weights.
+
+    The log-sum-exps run over whole rows and columns, so every zero-weight entry adds
+    :math:`e^0`; only the rows (columns) with a positive and a negative are averaged, and
+    ``F.softplus`` (linear above 20) is the references'. Plain autograd ops: the gradient
+    with respect to ``x`` at fixed weights, and its higher derivatives, are exact.
+    """
+    g = prm.log_scale
+    l_p = g * (x - prm.pos_margin) * w_p
+    l_n = g * (prm.neg_margin - x) * w_n
+    valid_r = pos.any(-1) & neg.any(-1)
+    valid_c = pos.any(-2) & neg.any(-2)
+    zero = torch.zeros((), dtype=x.dtype, device=x.device)
+    z_r = torch.logsumexp(l_p, -1) + torch.logsumexp(l_n, -1)
+    z_c = torch.logsumexp(l_p, -2) + torch.logsumexp(l_n, -2)
+    loss_r = torch.where(valid_r, F.softplus(z_r), zero).sum(-1)
+    loss_c = torch.where(valid_c, F.softplus(z_c), zero).sum(-1)
+    coef_r, coef_c, counted = _direction_coefficients(valid_r, valid_c, x.dtype)
+    return (coef_r * loss_r + coef_c * loss_c) / g, counted
+
+
 def _reduce_samples(
     loss: torch.Tensor, counted: torch.Tensor, reduction: str, batched: bool
 ) -> torch.Tensor:
@@ -390,6 +447,7 @@ def circle_loss(
     neg_optimal: float = 1.4,
     log_scale: float = 24.0,
     reduction: Reduction = "mean",
+    masking: Masking = "strict",
 ) -> torch.Tensor:
     r"""Weighted circle loss with strict log-sum-exps over the positive and negative sets.
 
@@ -427,6 +485,18 @@ def circle_loss(
     ``CircleLoss(m, gamma)`` divided by ``gamma`` (rows; the columns are its loss with
     the roles of the two embedding sets swapped).
 
+    ``masking="shifted"`` computes the loss as vision3d / GeoTransformer do (the values
+    and gradients of their ``circle_loss(feat_dists, pos_masks, neg_masks, ...)`` on each
+    sample): the weights are :math:`w^p = \mathrm{sg}(\max(d - 10^5 [\lnot P] - O_p, 0)
+    s_p)`, :math:`w^n = \mathrm{sg}(\max(O_n - d - 10^5 [\lnot N], 0) s_n)` and the
+    log-sum-exps run over **whole** rows and columns, so every entry of zero weight (all
+    masked entries, and positives/negatives past their optimum) adds :math:`e^0 = 1`, and a
+    non-positive entry farther than :math:`10^5` leaks in as a positive. Rows and columns
+    count as above. Where the references give NaN (no row or column with a positive and a
+    negative: the mean of nothing) this gives what ``"strict"`` gives (the other direction's
+    mean, or 0); a batch is the mean of the per-sample references' losses (the references
+    take one :math:`(M, N)` matrix). Plain autograd, :math:`O(MN)` memory.
+
     Args:
         dist: :math:`(M, N)` or :math:`(B, M, N)` distances (any float dtype).
         pos_mask: bool, same shape: positive pairs.
@@ -441,6 +511,7 @@ def circle_loss(
         log_scale: :math:`\gamma > 0`.
         reduction: ``"mean"`` (over the samples of the batch that have a valid row or
             column), ``"sum"``, or ``"none"``.
+        masking: ``"strict"`` (ours) or ``"shifted"`` (the references', see above).
 
     Returns:
         The loss: a scalar, or :math:`(B,)` per-sample losses for ``reduction="none"``
@@ -449,7 +520,7 @@ def circle_loss(
     Raises:
         ShapeError: ``dist`` is not 2-D or 3-D, or a mask/scale has another shape.
         ValueError: a mask is not bool, ``dist`` is not floating point, a dtype/device
-            mismatch, ``log_scale <= 0``, or an unknown ``reduction``.
+            mismatch, ``log_scale <= 0``, or an unknown ``reduction`` or ``masking``.
 
     Example:
         >>> d = torch.rand(2, 6, 5)
@@ -458,8 +529,11 @@ def circle_loss(
         torch.Size([])
         >>> circle_loss(d, pos, ~pos, reduction="none").shape
         torch.Size([2])
+        >>> bool(circle_loss(d, pos, ~pos, masking="shifted") > circle_loss(d, pos, ~pos))
+        True
     """
     _check_choice(reduction, "reduction", _REDUCTIONS)
+    _check_choice(masking, "masking", _MASKINGS)
     if not isinstance(dist, torch.Tensor) or dist.dim() not in (2, 3):
         got = tuple(dist.shape) if isinstance(dist, torch.Tensor) else type(dist).__name__
         raise ShapeError(f"dist: expected shape (M, N) or (B, M, N), got {got}")
@@ -499,6 +573,14 @@ def circle_loss(
         float(neg_optimal),
         float(log_scale),
     )
+    if masking == "shifted":
+        cdt = _compute_dtype(dist)
+        x = dist.to(cdt)
+        sp = None if pos_scales is None else pos_scales.detach().to(cdt)
+        sn = None if neg_scales is None else neg_scales.detach().to(cdt)
+        w_p, w_n = _shifted_weights(x, pos_mask, neg_mask, sp, sn, prm)
+        loss, counted = _shifted_circle_per_sample(x, pos_mask, neg_mask, w_p, w_n, prm)
+        return _reduce_samples(loss, counted, reduction, batched)
     loss, counted, *_ = _CircleLossFunction.apply(
         dist,
         pos_mask,
@@ -590,6 +672,7 @@ def coarse_circle_loss(
     log_scale: float = 40.0,
     eps: float = 1e-8,
     reduction: Reduction = "mean",
+    masking: Masking = "strict",
 ) -> torch.Tensor:
     r"""Overlap-weighted circle loss between image patches and point patches.
 
@@ -601,6 +684,11 @@ def coarse_circle_loss(
     pairs where only one side overlaps little). Pairs in between are ignored. The positive
     scale is ``sqrt`` (2D3D-MATR, GeoTransformer), ``linear`` or ``none`` (1) of the
     smaller overlap.
+
+    ``masking="shifted"`` reproduces 2D3D-MATR's coarse loss: its masks (positive where
+    the smaller overlap is :math:`>` ``pos_overlap``, negative where the **smaller**
+    overlap is :math:`<` ``neg_overlap``) and the shifted circle loss of
+    :func:`circle_loss`.
 
     Args:
         feats_2d: :math:`(M, C)` or :math:`(B, M, C)` image-patch features.
@@ -622,6 +710,7 @@ def coarse_circle_loss(
         log_scale: :math:`\gamma` (40 in the paper).
         eps: added under the square root.
         reduction: as in :func:`circle_loss`.
+        masking: ``"strict"`` or ``"shifted"`` (2D3D-MATR's masks and loss, see above).
 
     Returns:
         The loss, as in :func:`circle_loss`.
@@ -629,7 +718,7 @@ def coarse_circle_loss(
     Raises:
         ShapeError: shapes that do not agree.
         ValueError: non-float features or overlaps, non-bool valid masks, dtype/device
-            mismatch, or an unknown ``pos_scale``/``reduction``.
+            mismatch, or an unknown ``pos_scale``/``reduction``/``masking``.
 
     Example:
         >>> f2, f3 = torch.randn(8, 16), torch.randn(6, 16)
@@ -639,6 +728,7 @@ def coarse_circle_loss(
         torch.Size([])
     """
     _check_choice(pos_scale, "pos_scale", _POS_SCALES)
+    _check_choice(masking, "masking", _MASKINGS)
     feats_2d, feats_3d, batched, dims = _check_features(feats_2d, feats_3d)
     spec = ("B", "M", "N") if batched else ("M", "N")
     for o, name in ((overlap_2d, "overlap_2d"), (overlap_3d, "overlap_3d")):
@@ -652,8 +742,10 @@ def coarse_circle_loss(
     o3 = overlap_3d if batched else overlap_3d[None]
     with torch.no_grad():
         lo, hi = torch.minimum(o2, o3), torch.maximum(o2, o3)
-        pos = lo >= pos_overlap
-        neg = hi < neg_overlap
+        if masking == "shifted":  # 2D3D-MATR: both masks from the smaller overlap
+            pos, neg = lo > pos_overlap, lo < neg_overlap
+        else:
+            pos, neg = lo >= pos_overlap, hi < neg_overlap
         pair_valid = _pair_valid(v2, v3)
         if pair_valid is not None:
             pos, neg = pos & pair_valid, neg & pair_valid
@@ -673,6 +765,7 @@ def coarse_circle_loss(
         neg_optimal=neg_optimal,
         log_scale=log_scale,
         reduction=reduction,
+        masking=masking,
     )
     return loss if batched or reduction != "none" else loss.reshape(())
 
@@ -701,6 +794,7 @@ def fine_circle_loss(
     log_scale: float = 24.0,
     eps: float = 1e-8,
     reduction: Reduction = "mean",
+    masking: Masking = "strict",
 ) -> torch.Tensor:
     r"""Circle loss on pixel-point pairs, with masks from the ground-truth pose.
 
@@ -718,6 +812,10 @@ def fine_circle_loss(
     L2-normalised features (as 2D3D-MATR and the Diff2I2P release compute it, although the
     default margins were chosen for unsquared distances); ``squared=False`` uses
     :math:`\sqrt{2 - 2\cos + \epsilon}`. The masks carry no gradient.
+
+    ``masking="shifted"`` applies the shifted circle loss of :func:`circle_loss` to the
+    same masks, as 2D3D-MATR's fine loss does (its pixels all have depth, being
+    ground-truth correspondences, so its masks are these).
 
     Args:
         feats_2d: :math:`(B, M, C)` pixel features (``B`` samples, e.g. patch pairs).
@@ -742,6 +840,7 @@ def fine_circle_loss(
         log_scale: :math:`\gamma` (24 in the paper).
         eps: added under the square root when ``squared=False``.
         reduction: as in :func:`circle_loss`.
+        masking: ``"strict"`` or ``"shifted"``.
 
     Returns:
         The loss, as in :func:`circle_loss` (:math:`(B,)` for ``reduction="none"``).
@@ -749,7 +848,7 @@ def fine_circle_loss(
     Raises:
         ShapeError: shapes that do not agree.
         ValueError: non-float inputs, non-bool valid masks, dtype/device mismatch, or an
-            unknown ``reduction``.
+            unknown ``reduction`` or ``masking``.
 
     Example:
         >>> B, M, N = 2, 5, 7
@@ -760,6 +859,7 @@ def fine_circle_loss(
         >>> loss.shape
         torch.Size([])
     """
+    _check_choice(masking, "masking", _MASKINGS)
     dims: dict[str, int] = {}
     check_shape(feats_2d, "feats_2d", ("B", "M", "C"), dims)
     check_shape(feats_3d, "feats_3d", ("B", "N", "C"), dims)
@@ -798,6 +898,7 @@ def fine_circle_loss(
         neg_optimal=neg_optimal,
         log_scale=log_scale,
         reduction=reduction,
+        masking=masking,
     )
 
 
@@ -936,6 +1037,7 @@ class CircleLoss(nn.Module):
         neg_optimal: see :func:`circle_loss`.
         log_scale: see :func:`circle_loss`.
         reduction: see :func:`circle_loss`.
+        masking: see :func:`circle_loss`.
 
     Example:
         >>> loss_fn = CircleLoss(log_scale=24.0)
@@ -952,12 +1054,14 @@ class CircleLoss(nn.Module):
         neg_optimal: float = 1.4,
         log_scale: float = 24.0,
         reduction: Reduction = "mean",
+        masking: Masking = "strict",
     ) -> None:
         super().__init__()
         _check_choice(reduction, "reduction", _REDUCTIONS)
+        _check_choice(masking, "masking", _MASKINGS)
         self.pos_margin, self.neg_margin = pos_margin, neg_margin
         self.pos_optimal, self.neg_optimal = pos_optimal, neg_optimal
-        self.log_scale, self.reduction = log_scale, reduction
+        self.log_scale, self.reduction, self.masking = log_scale, reduction, masking
 
     def forward(
         self,
@@ -980,6 +1084,7 @@ class CircleLoss(nn.Module):
             neg_optimal=self.neg_optimal,
             log_scale=self.log_scale,
             reduction=self.reduction,
+            masking=self.masking,
         )
 
 
@@ -992,6 +1097,7 @@ class CoarseCircleLoss(nn.Module):
         pos_scale: see :func:`coarse_circle_loss`.
         log_scale: see :func:`coarse_circle_loss`.
         reduction: see :func:`coarse_circle_loss`.
+        masking: see :func:`coarse_circle_loss`.
 
     Example:
         >>> o = torch.eye(5, 4) * 0.9
@@ -1006,12 +1112,15 @@ class CoarseCircleLoss(nn.Module):
         pos_scale: Literal["sqrt", "linear", "none"] = "sqrt",
         log_scale: float = 40.0,
         reduction: Reduction = "mean",
+        masking: Masking = "strict",
     ) -> None:
         super().__init__()
         _check_choice(pos_scale, "pos_scale", _POS_SCALES)
         _check_choice(reduction, "reduction", _REDUCTIONS)
+        _check_choice(masking, "masking", _MASKINGS)
         self.pos_overlap, self.neg_overlap = pos_overlap, neg_overlap
         self.pos_scale, self.log_scale, self.reduction = pos_scale, log_scale, reduction
+        self.masking = masking
 
     def forward(
         self,
@@ -1035,6 +1144,7 @@ class CoarseCircleLoss(nn.Module):
             pos_scale=self.pos_scale,
             log_scale=self.log_scale,
             reduction=self.reduction,
+            masking=self.masking,
         )
 
 
@@ -1049,6 +1159,7 @@ class FineCircleLoss(nn.Module):
         squared: see :func:`fine_circle_loss`.
         log_scale: see :func:`fine_circle_loss`.
         reduction: see :func:`fine_circle_loss`.
+        masking: see :func:`fine_circle_loss`.
 
     Example:
         >>> loss_fn = FineCircleLoss(squared=False)
@@ -1065,12 +1176,15 @@ class FineCircleLoss(nn.Module):
         squared: bool = True,
         log_scale: float = 24.0,
         reduction: Reduction = "mean",
+        masking: Masking = "strict",
     ) -> None:
         super().__init__()
         _check_choice(reduction, "reduction", _REDUCTIONS)
+        _check_choice(masking, "masking", _MASKINGS)
         self.pos_radius_3d, self.pos_radius_2d = pos_radius_3d, pos_radius_2d
         self.neg_radius_3d, self.neg_radius_2d = neg_radius_3d, neg_radius_2d
         self.squared, self.log_scale, self.reduction = squared, log_scale, reduction
+        self.masking = masking
 
     def forward(
         self,
@@ -1104,6 +1218,7 @@ class FineCircleLoss(nn.Module):
             squared=self.squared,
             log_scale=self.log_scale,
             reduction=self.reduction,
+            masking=self.masking,
         )
 
 
