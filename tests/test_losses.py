@@ -993,3 +993,19 @@ def test_masking_errors() -> None:
     for cls in (dro.CircleLoss, dro.CoarseCircleLoss, dro.FineCircleLoss):
         with pytest.raises(ValueError, match="masking"):
             cls(masking="none")  # type: ignore[call-arg, arg-type]
+
+
+def test_docs_coming_from_example_runs(capsys: pytest.CaptureFixture[str]) -> None:
+    """The runnable example of docs/losses.rst, "Coming from GeoTransformer / 2D3D-MATR"."""
+    from pathlib import Path
+
+    text = (Path(__file__).parents[1] / "docs" / "losses.rst").read_text()
+    section = text[text.index("Coming from GeoTransformer / 2D3D-MATR") :]
+    block = section[section.index(".. code-block:: python") :].splitlines()[2:]
+    code = []
+    for line in block:
+        if line.strip() and not line.startswith("    "):
+            break
+        code.append(line[4:])
+    exec(compile("\n".join(code), "docs/losses.rst", "exec"), {})
+    assert capsys.readouterr().out

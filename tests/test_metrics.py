@@ -629,3 +629,19 @@ def test_evaluation_protocols_and_errors() -> None:
         metrics.patch_inlier_ratio(ov, pair_indices=(idx - 1, idx))
     with pytest.raises(ValueError, match="pair_indices: expected a"):
         metrics.patch_inlier_ratio(ov, pair_indices=idx)  # type: ignore[arg-type]
+
+
+def test_docs_coming_from_example_runs(capsys: pytest.CaptureFixture[str]) -> None:
+    """The runnable example of docs/metrics.rst's "Coming from 2D3D-MATR / vision3d" section."""
+    from pathlib import Path
+
+    text = (Path(__file__).parents[1] / "docs" / "metrics.rst").read_text()
+    section = text[text.index("Coming from 2D3D-MATR / vision3d") :]
+    block = section[section.index(".. code-block:: python") :].splitlines()[2:]
+    code = []
+    for line in block:
+        if line.strip() and not line.startswith("    "):
+            break
+        code.append(line[4:])
+    exec(compile("\n".join(code), "docs/metrics.rst", "exec"), {})
+    assert capsys.readouterr().out
