@@ -17,6 +17,7 @@ def test_demo_runs_and_reports(tmp_path: Path, capsys: pytest.CaptureFixture[str
     assert main(["demo", "--batch", "1", "--out", str(png)]) == 0
     out = capsys.readouterr().out
     assert "diffreg_ops demo" in out and "time:" in out
+    assert "model input: RGB" in out.splitlines()[1]  # the first lines say what it sees
     for name in ("IR ", "FMR ", "RR ", "RRE ", "RTE "):
         assert name in out
     from PIL import Image
@@ -25,12 +26,18 @@ def test_demo_runs_and_reports(tmp_path: Path, capsys: pytest.CaptureFixture[str
         assert im.size == (3 * 160 * 3, 120 * 3)
 
 
-def test_demo_returns_the_metrics_it_printed() -> None:
+def test_demo_returns_the_metrics_it_printed(capsys: pytest.CaptureFixture[str]) -> None:
     from diffreg_ops.demo import run_demo
 
     res = run_demo(batch=1, seed=1, out=None)
     assert set(res) == {"ir", "fmr", "rr", "rre_deg", "rte_m", "converged", "seconds"}
     assert 0.0 <= res["ir"] <= 1.0 and res["rr"] in (0.0, 1.0) and res["seconds"] > 0
+    out = capsys.readouterr().out
+    assert f"IR  (inlier ratio, 5 cm):        {100 * res['ir']:.1f} %" in out
+    assert f"FMR (IR >= 10 %):                {100 * res['fmr']:.1f} %" in out
+    assert f"RR  (RMSE < 10 cm):              {100 * res['rr']:.1f} %" in out
+    assert f"RRE (registered pairs):          {res['rre_deg']:.2f} deg" in out
+    assert f"RTE (registered pairs):          {100 * res['rte_m']:.1f} cm" in out
 
 
 def test_bench_without_benchmarks_folder_fails_clearly(

@@ -290,3 +290,16 @@ def test_bad_config_values_raise() -> None:
         ModelConfig(hessian="newton")
     with pytest.raises(ValueError, match="valid"):
         ModelConfig.from_dict({"nope": 1})
+
+
+def test_no_dct_model_trains_without_offsets() -> None:
+    torch.manual_seed(0)
+    model = ReferenceModel(ModelConfig(use_dct=False, gamma=0.01, **TINY))
+    b = _batch()
+    out = model(
+        b.image, b.points, b.K, b.depth, b.R, b.t, generator=torch.Generator().manual_seed(0)
+    )
+    assert float(out.offset) == 0.0 and torch.isfinite(out.loss)
+    out.loss.backward()
+    assert all(p.grad is None for p in model.dct.parameters())  # the MLP takes no part
+    assert model.image_encoder.stem[0].weight.grad is not None

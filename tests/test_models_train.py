@@ -110,6 +110,11 @@ def test_train_resumes_and_eval_prints_the_table(
         assert row in out
     assert main(["eval", str(cfg), str(ckpt), "--no-progress", "--oracle-coarse"]) == 0
     assert "2 pairs" in capsys.readouterr().out
+    # the papers' definitions (2D3D-MATR's eval.py) on request
+    assert main(["eval", str(cfg), str(ckpt), "--no-progress", "--protocol", "2d3dmatr"]) == 0
+    out = capsys.readouterr().out
+    for row in ("PIR (%)", "IR (%)", "FMR (%)", "RR (%)", "RRE (deg)", "2 pairs"):
+        assert row in out
 
 
 def _free_port() -> int:
@@ -151,3 +156,27 @@ def test_torchrun_two_processes_equal_one_with_double_batch(tmp_path: Path) -> N
     assert a.keys() == b.keys()
     for k in a:
         torch.testing.assert_close(a[k], b[k], rtol=1e-4, atol=1e-5, msg=k)
+
+
+def test_rgbd_training_on_the_stream_resumes_and_evaluates(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    text = (
+        CONFIG.format(
+            out=(tmp_path / "s").as_posix(), steps=2, batch=2, gamma=0.01, optimizer="adamw"
+        )
+        .replace('kind = "synthetic"', 'kind = "stream"\nworkers = 1\nshuffle_buffer = 2')
+        .replace("[model]\n", '[model]\nimage_input = "rgbd"\ngeometric_embedding = "offset"\n')
+    )
+    cfg = tmp_path / "s.toml"
+    cfg.write_text(text)
+    assert main(["train", str(cfg), "--steps", "1", "--no-progress"]) == 0
+    assert main(["train", str(cfg), "--no-progress"]) == 0  # resumes on later scenes
+    state = torch.load(tmp_path / "s" / "last.pt", weights_only=True)
+    assert state["step"] == 2 and state["model_config"]["image_input"] == "rgbd"
+    lines = [json.loads(x) for x in (tmp_path / "s" / "log.jsonl").read_text().splitlines()]
+    assert [x["step"] for x in lines] == [1, 2] and all(x["loss"] > 0 for x in lines)
+    assert "data_sec" in lines[0]
+    capsys.readouterr()
+    assert main(["eval", str(cfg), str(tmp_path / "s" / "last.pt"), "--no-progress"]) == 0
+    assert "2 pairs" in capsys.readouterr().out

@@ -177,6 +177,7 @@ def _eval(args: argparse.Namespace) -> int:
             progress=not args.no_progress,
             oracle_coarse=args.oracle_coarse,
             prior_sigma=args.prior_sigma,
+            protocol=args.protocol,
         )
     except (FileNotFoundError, ValueError) as exc:
         print(f"diffreg-ops eval: {exc}", file=sys.stderr)
@@ -269,6 +270,12 @@ def build_parser() -> argparse.ArgumentParser:
         type=float,
         default=None,
         help="identity-pose prior on the coarse scores (0: off; default: the config's)",
+    )
+    ev.add_argument(
+        "--protocol",
+        choices=("diffreg", "2d3dmatr"),
+        default="diffreg",
+        help="metric definitions: ours (default) or 2D3D-MATR's eval.py (the papers' tables)",
     )
     ev.add_argument("--no-progress", action="store_true", help="no progress bar")
     ev.set_defaults(func=_eval)

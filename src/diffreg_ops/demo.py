@@ -151,7 +151,14 @@ def run_demo(
     t_data = time.perf_counter() - t0
     model = load_pretrained()
     t1 = time.perf_counter()
-    reg = model.register(b.image, b.points, b.K, generator=torch.Generator().manual_seed(seed))
+    rgbd = model.config.image_input == "rgbd"
+    reg = model.register(
+        b.image,
+        b.points,
+        b.K,
+        b.depth if rgbd else None,
+        generator=torch.Generator().manual_seed(seed),
+    )
     t_reg = time.perf_counter() - t1
     u = (reg.pixels[..., 0] / 2).round().long()
     v = (reg.pixels[..., 1] / 2).round().long()
@@ -194,6 +201,8 @@ def run_demo(
         f"diffreg_ops demo: {batch} synthetic {height}x{width} image / point cloud pairs "
         f"(held-out scene), {num_points} points per cloud"
     )
+    seen = "RGB-D: the image and its own depth map" if rgbd else "RGB: the image only"
+    print(f"  model input: {seen} (and the point cloud)")
     print("  reference model (shipped checkpoint): coarse-to-fine matching -> DCT ->")
     print("  pnp_ransac -> bpnp refinement")
     print(f"  IR  (inlier ratio, 5 cm):        {100 * res['ir']:.1f} %")

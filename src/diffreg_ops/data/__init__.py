@@ -4,6 +4,8 @@
   :func:`collate_samples` (pads clouds, with a mask).
 * :mod:`~diffreg_ops.data.synthetic`: deterministic furnished rooms ray-cast with
   trimesh (Embree when installed), fused voxel-downsampled clouds, overlap-filtered pairs.
+* :mod:`~diffreg_ops.data.stream`: :class:`SyntheticStream`, an endless stream of pairs of
+  new scenes (training without repeats, generated in DataLoader workers).
 * :mod:`~diffreg_ops.data.matr`: :class:`MatrDataset` over the preprocessed 7-Scenes /
   RGB-D Scenes V2 layout of 2D3D-MATR (safe metadata loading), its writer and converter.
 * :mod:`~diffreg_ops.data.preview`: a picture of a sample (``diffreg-ops show-sample``).
@@ -23,6 +25,7 @@ from .matr import (
 )
 from .preview import depth_colormap, sample_preview, save_preview
 from .sample import Sample, SampleBatch, collate_samples
+from .stream import SyntheticStream, subsample_points
 from .synthetic import (
     RAYCAST_BACKENDS,
     RGBDFrame,
@@ -54,6 +57,7 @@ __all__ = [
     "SensorNoise",
     "SyntheticPairs",
     "SyntheticScene",
+    "SyntheticStream",
     "UnsafePickleError",
     "camera_trajectory",
     "cloud_visibility",
@@ -72,6 +76,7 @@ __all__ = [
     "render_rgbd",
     "sample_preview",
     "save_preview",
+    "subsample_points",
     "voxel_downsample",
     "write_matr_dataset",
 ]

@@ -872,11 +872,11 @@ def camera_trajectory(
     rng = _seed_rng(scene.seed, seed, 0x7A1)
     lo, hi = scene.free_region
     length_needed = step * (num_frames - 1)
-    way = [rng.uniform(lo, hi)]
+    way = [np.asarray(rng.uniform(lo, hi))]
     min_hop = 0.4 * float(np.linalg.norm(hi[:2] - lo[:2]))
     while True:
         for _ in range(20):  # prefer waypoints far apart: long sweeps, not jitter
-            nxt = rng.uniform(lo, hi)
+            nxt = np.asarray(rng.uniform(lo, hi))
             if np.linalg.norm(nxt[:2] - way[-1][:2]) >= min_hop:
                 break
         way.append(nxt)

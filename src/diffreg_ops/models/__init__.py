@@ -14,6 +14,7 @@ from .encoders import (
     farthest_point_sampling,
     knn,
 )
+from .geometric import DistanceEmbedding, lift_patches, lift_pixels
 from .matching import (
     Correspondences,
     PatchOverlaps,
@@ -42,6 +43,7 @@ __all__ = [
     "CoarseAttention",
     "Correspondences",
     "DataConfig",
+    "DistanceEmbedding",
     "ImageEncoder",
     "ImageFeatures",
     "ModelConfig",
@@ -59,6 +61,8 @@ __all__ = [
     "farthest_point_sampling",
     "fine_match",
     "knn",
+    "lift_patches",
+    "lift_pixels",
     "load_checkpoint",
     "load_config",
     "load_diffusers_prior",

@@ -149,6 +149,8 @@ class ImageEncoder(nn.Module):
         coarse_dim: channels of the coarse (patch) features.
         fine_dim: channels of the fine features.
         width: channels of the first stage (later stages use 1.5x and 2x).
+        depth_input: also read the image's own depth map (RGB-D): its inverse depth
+            ``1 / z`` and a validity channel (0 where the depth is missing).
 
     Raises:
         ValueError: non-positive sizes.
@@ -164,12 +166,16 @@ class ImageEncoder(nn.Module):
     stride = 2
     patch = 8
 
-    def __init__(self, coarse_dim: int = 64, fine_dim: int = 32, width: int = 24) -> None:
+    def __init__(
+        self, coarse_dim: int = 64, fine_dim: int = 32, width: int = 24, depth_input: bool = False
+    ) -> None:
         super().__init__()
         if min(coarse_dim, fine_dim, width) < 1:
             raise ValueError("coarse_dim, fine_dim, width: expected positive ints")
+        self.depth_input = depth_input
         w1, w2, w3 = width, width * 3 // 2, width * 2
-        self.stem = nn.Sequential(nn.Conv2d(5, w1, 4, 2, 1), nn.GroupNorm(4, w1), nn.ReLU())
+        cin = 7 if depth_input else 5
+        self.stem = nn.Sequential(nn.Conv2d(cin, w1, 4, 2, 1), nn.GroupNorm(4, w1), nn.ReLU())
         self.stage1 = _ResBlock(w1, w1, 1)  # stride 2
         self.stage2 = _ResBlock(w1, w2, 2)  # stride 4
         self.stage3 = _ResBlock(w2, w3, 2)  # stride 8
@@ -179,18 +185,23 @@ class ImageEncoder(nn.Module):
         self.fine_out = nn.Conv2d(fine_dim, fine_dim, 3, 1, 1)
         self.coarse_out = nn.Conv2d(w3, coarse_dim, 1)
 
-    def forward(self, image: torch.Tensor, K: torch.Tensor) -> ImageFeatures:
+    def forward(
+        self, image: torch.Tensor, K: torch.Tensor, depth: torch.Tensor | None = None
+    ) -> ImageFeatures:
         """Encode images.
 
         Args:
             image: :math:`(B, 3, H, W)` RGB in ``[0, 1]``; ``H`` and ``W`` multiples of 8.
             K: :math:`(3, 3)` or :math:`(B, 3, 3)` intrinsics.
+            depth: :math:`(B, 1, H, W)` the image's depth in metres, ``<= 0`` where
+                missing; required with ``depth_input``, ignored otherwise.
 
         Returns:
             :class:`ImageFeatures`.
 
         Raises:
             ShapeError: a bad image shape.
+            ValueError: ``depth_input`` without ``depth``.
         """
         dims = check_shape(image, "image", ("B", 3, "H", "W"))
         _, _, h, w = image.shape
@@ -198,7 +209,15 @@ class ImageEncoder(nn.Module):
             raise ValueError(f"image: H and W must be multiples of {self.patch}, got {h}x{w}")
         Kb = K.expand(dims["B"], 3, 3) if K.dim() == 2 else K
         rays = _image_rays(h, w, Kb, image, 1).permute(0, 3, 1, 2)
-        x = torch.cat(((image - 0.5) * 2.0, rays), dim=1)
+        parts = [(image - 0.5) * 2.0, rays]
+        if self.depth_input:
+            if depth is None:
+                raise ValueError("depth: required by an RGB-D image encoder (depth_input=True)")
+            check_shape(depth, "depth", ("B", 1, h, w), dims)
+            ok = depth > 0
+            inv = torch.where(ok, 1.0 / depth.clamp_min(1e-3), torch.zeros_like(depth))
+            parts += [inv, ok.to(image.dtype)]
+        x = torch.cat(parts, dim=1)
         x0 = self.stem(x)
         x1 = self.stage1(x0)
         x2 = self.stage2(x1)
@@ -253,7 +272,9 @@ class PointEncoder(nn.Module):
     """kNN local-aggregation point encoder with farthest-point-sampled coarse nodes.
 
     Each point enters with its coordinates relative to the cloud's centroid, its ray
-    ``(x/z, y/z)`` and its depth ``z`` (in the cloud's own frame).
+    ``(x/z, y/z)`` and its depth ``z`` (in the cloud's own frame). With
+    ``absolute=False`` it sees relative coordinates only (translation-invariant features:
+    the RGB-D model runs one such encoder on the cloud and on the lifted image pixels).
 
     Args:
         coarse_dim: channels of the node features.
@@ -262,6 +283,7 @@ class PointEncoder(nn.Module):
         group_size: points in each node's patch (its nearest points).
         k: neighbours of the fine aggregation.
         radius: metres; relative coordinates are divided by it.
+        absolute: feed each point's absolute position (see above).
 
     Raises:
         ValueError: non-positive sizes.
@@ -281,25 +303,37 @@ class PointEncoder(nn.Module):
         group_size: int = 16,
         k: int = 16,
         radius: float = 0.1,
+        absolute: bool = True,
     ) -> None:
         super().__init__()
         if min(coarse_dim, fine_dim, num_nodes, group_size, k) < 1 or radius <= 0:
             raise ValueError("PointEncoder: sizes and radius must be positive")
         self.num_nodes, self.group_size, self.k = num_nodes, group_size, k
-        self.embed = nn.Linear(6, fine_dim)
+        self.absolute = absolute
+        # relative mode: every point starts from one learned feature
+        self.embed = nn.Linear(6 if absolute else 1, fine_dim)
         self.fine1 = _LocalAggregation(fine_dim, fine_dim, radius)
         self.fine2 = _LocalAggregation(fine_dim, fine_dim, radius)
         self.pool = _LocalAggregation(fine_dim, coarse_dim, 3 * radius)
-        self.node_pos = nn.Linear(3, coarse_dim)
+        self.node_pos = nn.Linear(3, coarse_dim) if absolute else None
         self.node1 = _LocalAggregation(coarse_dim, coarse_dim, 6 * radius)
         self.coarse_out = nn.Linear(coarse_dim, coarse_dim)
         self.fine_out = nn.Linear(fine_dim + coarse_dim, fine_dim)
 
-    def forward(self, points: torch.Tensor) -> PointFeatures:
+    def forward(
+        self,
+        points: torch.Tensor,
+        nodes: torch.Tensor | None = None,
+        node_valid: torch.Tensor | None = None,
+    ) -> PointFeatures:
         """Encode point clouds.
 
         Args:
             points: :math:`(B, N, 3)` points (all real; subsample clouds to a common ``N``).
+            nodes: :math:`(B, N_c, 3)` given node positions (e.g. lifted image patch
+                centres); default: ``num_nodes`` farthest-point-sampled points.
+            node_valid: :math:`(B, N_c)` bool with ``nodes``: invalid nodes are nobody's
+                neighbours and get zero features.
 
         Returns:
             :class:`PointFeatures`.
@@ -308,20 +342,40 @@ class PointEncoder(nn.Module):
             ShapeError: a bad shape.
             ValueError: fewer points than ``num_nodes``, ``group_size`` or ``k``.
         """
-        check_shape(points, "points", ("B", "N", 3))
+        dims = check_shape(points, "points", ("B", "N", 3))
         centre = points.mean(dim=1, keepdim=True)
-        # the point's own ray (x/z, y/z) and depth: clouds come in a camera-like frame, so
-        # this is the geometric counterpart of the image encoder's ray channels
-        f = F.relu(self.embed(torch.cat((points - centre, _ray_depth(points)), dim=-1)))
+        if self.absolute:
+            # the point's own ray (x/z, y/z) and depth: clouds come in a camera-like frame,
+            # so this is the geometric counterpart of the image encoder's ray channels
+            inp = torch.cat((points - centre, _ray_depth(points)), dim=-1)
+        else:
+            inp = points.new_ones(*points.shape[:-1], 1)
+        f = F.relu(self.embed(inp))
         nb = knn(points, points, self.k)
         f = f + self.fine1(f, points, points, nb)  # residual: keep each point's own feature
         f = f + self.fine2(f, points, points, nb)
-        node_idx = farthest_point_sampling(points, self.num_nodes)
-        nodes = _gather(points, node_idx)
+        if nodes is None:
+            nodes = _gather(points, farthest_point_sampling(points, self.num_nodes))
+        else:
+            check_shape(nodes, "nodes", ("B", "Nc", 3), dims)
+        if node_valid is not None:
+            check_shape(node_valid, "node_valid", ("B", nodes.shape[1]), dims)
+            far = (centre + 1e3).expand_as(nodes)
+            nodes = torch.where(node_valid[..., None], nodes, far)
         groups = knn(nodes, points, self.group_size)
-        g = self.pool(f, points, nodes, groups) + self.node_pos(nodes - centre)
-        nn_nodes = knn(nodes, nodes, min(8, self.num_nodes))
+        g = self.pool(f, points, nodes, groups)
+        if self.node_pos is not None:
+            g = g + self.node_pos(nodes - centre)
+        if node_valid is not None:
+            g = g * node_valid[..., None].to(g.dtype)
+        nn_nodes = knn(nodes, nodes, min(8, nodes.shape[1]))
+        if node_valid is not None:  # an invalid neighbour is replaced by the node itself
+            own = torch.arange(nodes.shape[1], device=nodes.device)[None, :, None]
+            ok = torch.gather(node_valid, 1, nn_nodes.flatten(1)).reshape(nn_nodes.shape)
+            nn_nodes = torch.where(ok, nn_nodes, own)
         g = g + self.node1(g, nodes, nodes, nn_nodes)
+        if node_valid is not None:
+            g = g * node_valid[..., None].to(g.dtype)
         nearest = knn(points, nodes, 1)[..., 0]
         fine = self.fine_out(torch.cat((f, _gather(g, nearest)), dim=-1))
         return PointFeatures(self.coarse_out(g), fine, nodes, groups)

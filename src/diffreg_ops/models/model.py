@@ -33,6 +33,7 @@ from ..ransac import pnp_ransac
 from ..render import render_depth
 from .attention import CoarseAttention
 from .encoders import ImageEncoder, PointEncoder, _gather, _image_rays, _ray_depth
+from .geometric import lift_patches, lift_pixels
 from .matching import (
     Correspondences,
     _fine_grid,
@@ -48,6 +49,8 @@ from .prior import StandInDepthPrior
 __all__ = ["ModelConfig", "ModelOutput", "ReferenceModel", "Registration"]
 
 _HESSIANS = ("exact", "gauss_newton")
+_IMAGE_INPUTS = ("rgb", "rgbd")
+_EMBEDDINGS = ("distance", "offset")
 
 
 @dataclass
@@ -55,6 +58,15 @@ class ModelConfig:
     """Every hyper-parameter of :class:`ReferenceModel` (the ``[model]`` table of a config).
 
     Attributes:
+        image_input: what the image encoder sees: ``"rgb"``, or ``"rgbd"``: also the
+            image's own depth map (the pair's sensor depth, 0 = missing). With ``"rgbd"``
+            the image patches are lifted to 3-D, one point encoder with relative
+            coordinates only describes the lifted pixels around each image patch and the
+            cloud around each node (shared weights), and the coarse attention uses the
+            pose-invariant distance biases (:mod:`~diffreg_ops.models.geometric`).
+        geometric_embedding: ``"rgbd"`` only: ``"distance"`` (attention biases of the
+            pairwise distances, invariant to any rigid motion) or ``"offset"`` (also the
+            offset vectors: invariant to translations, tolerant of small rotations).
         coarse_dim: channels of the patch features.
         fine_dim: channels of the pixel / point features.
         image_width: channels of the image encoder's first stage.
@@ -70,7 +82,8 @@ class ModelConfig:
         test_patches: predicted patch pairs per sample at inference.
         per_patch: correspondences per patch pair.
         dct_hidden: hidden width of the DCT MLP.
-        use_dct: apply DCT offsets at inference.
+        use_dct: apply the DCT offsets: in training (offset loss, the CSD pose path) and
+            at inference (:meth:`ReferenceModel.register` can override it there).
         coarse_prior_sigma: inference: ``sigma`` of the pose prior on the coarse scores
             (:func:`~diffreg_ops.models.pose_prior_logits`, normalised-ray units), under
             the identity pose unless :meth:`ReferenceModel.register` gets ``pose_prior``;
@@ -97,6 +110,8 @@ class ModelConfig:
         csd_grad_clip: clamp of the CSD gradient entries (0: none).
     """
 
+    image_input: str = "rgb"
+    geometric_embedding: str = "distance"
     coarse_dim: int = 64
     fine_dim: int = 32
     image_width: int = 24
@@ -132,6 +147,15 @@ class ModelConfig:
     csd_grad_clip: float = 0.1
 
     def __post_init__(self) -> None:
+        if self.image_input not in _IMAGE_INPUTS:
+            raise ValueError(
+                f"image_input: expected one of {_IMAGE_INPUTS}, got {self.image_input!r}"
+            )
+        if self.geometric_embedding not in _EMBEDDINGS:
+            raise ValueError(
+                f"geometric_embedding: expected one of {_EMBEDDINGS}, "
+                f"got {self.geometric_embedding!r}"
+            )
         if self.hessian not in _HESSIANS:
             raise ValueError(f"hessian: expected one of {_HESSIANS}, got {self.hessian!r}")
         if not self.coarse_prior_sigma >= 0:
@@ -241,11 +265,26 @@ class ReferenceModel(nn.Module):
         super().__init__()
         cfg = config or ModelConfig()
         self.config = cfg
-        self.image_encoder = ImageEncoder(cfg.coarse_dim, cfg.fine_dim, cfg.image_width)
-        self.point_encoder = PointEncoder(
-            cfg.coarse_dim, cfg.fine_dim, cfg.num_nodes, cfg.group_size, cfg.knn, cfg.radius
+        rgbd = cfg.image_input == "rgbd"
+        self.image_encoder = ImageEncoder(
+            cfg.coarse_dim, cfg.fine_dim, cfg.image_width, depth_input=rgbd
         )
-        self.coarse_attention = CoarseAttention(cfg.coarse_dim, cfg.coarse_layers, cfg.coarse_heads)
+        self.point_encoder = PointEncoder(
+            cfg.coarse_dim,
+            cfg.fine_dim,
+            cfg.num_nodes,
+            cfg.group_size,
+            cfg.knn,
+            cfg.radius,
+            absolute=not rgbd,
+        )
+        self.coarse_attention = CoarseAttention(
+            cfg.coarse_dim,
+            cfg.coarse_layers,
+            cfg.coarse_heads,
+            geometric=rgbd,
+            offsets=cfg.geometric_embedding == "offset",
+        )
         self.dct = DeformableCorrespondenceTuning(cfg.fine_dim, cfg.fine_dim, cfg.dct_hidden)
         if prior is None:
             standin = StandInDepthPrior()
@@ -268,16 +307,38 @@ class ReferenceModel(nn.Module):
         ]
 
     # -- shared -------------------------------------------------------------------------
-    def _encode(self, image: torch.Tensor, points: torch.Tensor, K: torch.Tensor) -> dict[str, Any]:
-        img = self.image_encoder(image, K)
+    def _encode(
+        self,
+        image: torch.Tensor,
+        points: torch.Tensor,
+        K: torch.Tensor,
+        depth: torch.Tensor | None = None,
+        generator: torch.Generator | None = None,
+    ) -> dict[str, Any]:
+        rgbd = self.config.image_input == "rgbd"
+        if rgbd and depth is None:
+            raise ValueError("depth: required by a model with image_input = 'rgbd'")
+        img = self.image_encoder(image, K, depth)
         pts = self.point_encoder(points)
         hf, wf = img.fine.shape[-2:]
         c2, c3 = img.coarse.flatten(2).transpose(1, 2), pts.coarse
         patch_rays = _image_rays(
             image.shape[-2], image.shape[-1], K, image, ImageEncoder.patch
         ).flatten(1, 2)
+        patch_valid = None
+        if rgbd:
+            assert depth is not None
+            centres, patch_valid = lift_patches(depth, K, ImageEncoder.patch)
+            lifted = lift_pixels(
+                depth, K, points.shape[1], stride=ImageEncoder.stride, generator=generator
+            )
+            # the same point encoder describes the lifted pixels around each patch centre
+            c2 = c2 + self.point_encoder(lifted, centres, patch_valid).coarse
         if self.config.coarse_layers > 0:
-            c2, c3 = self.coarse_attention(c2, patch_rays, c3, _ray_depth(pts.nodes))
+            if rgbd:
+                c2, c3 = self.coarse_attention(c2, centres, c3, pts.nodes, patch_valid)
+            else:
+                c2, c3 = self.coarse_attention(c2, patch_rays, c3, _ray_depth(pts.nodes))
         if self.config.centre_features:
             c2, c3 = c2 - c2.mean(1, keepdim=True), c3 - c3.mean(1, keepdim=True)
         return {
@@ -290,6 +351,7 @@ class ReferenceModel(nn.Module):
             "groups": pts.groups,
             "nodes": pts.nodes,
             "patch_rays": patch_rays,
+            "patch_valid": patch_valid,
             "hf": hf,
             "wf": wf,
             "grid": _fine_grid(image.shape[-2], image.shape[-1], ImageEncoder.stride, image),
@@ -349,7 +411,8 @@ class ReferenceModel(nn.Module):
             image: :math:`(B, 3, H, W)` RGB in ``[0, 1]``.
             points: :math:`(B, N, 3)` clouds (all real points).
             K: :math:`(B, 3, 3)` intrinsics.
-            depth: :math:`(B, 1, H, W)` ground-truth depth of the image (supervision only).
+            depth: :math:`(B, 1, H, W)` depth of the image, 0 where missing: supervision,
+                and with ``image_input = "rgbd"`` also an input.
             R_gt: :math:`(B, 3, 3)` ground-truth rotation.
             t_gt: :math:`(B, 3)` ground-truth translation.
             generator: random draws of RANSAC and CSD.
@@ -362,7 +425,7 @@ class ReferenceModel(nn.Module):
         """
         cfg = self.config
         b = image.shape[0]
-        e = self._encode(image, points, K)
+        e = self._encode(image, points, K, depth, generator)
         gt = patch_overlaps(
             points,
             e["groups"],
@@ -415,27 +478,28 @@ class ReferenceModel(nn.Module):
         ).reshape(b, kp)
         fine = _per_sample_mean(fine, pair_valid)
         corr_valid = pair_valid.repeat_interleave(cfg.per_patch, dim=1)
-        x, offsets = self._offsets(e, corr, points, K, corr_valid)
-        pix_depth = torch.gather(fine_depth, 1, corr.pixel_idx)
-        off = offset_loss(
-            x,
-            offsets,
-            corr.pixels,
-            pix_depth,
-            K,
-            R_gt,
-            t_gt,
-            valid=corr_valid,
-            reduction="none",
-        )
-        counted = corr_valid & (pix_depth > 0)
-        offset = _per_sample_mean(off, counted)
         zero = image.new_zeros(())
+        if cfg.use_dct:
+            x, offsets = self._offsets(e, corr, points, K, corr_valid)
+            pix_depth = torch.gather(fine_depth, 1, corr.pixel_idx)
+            off = offset_loss(
+                x,
+                offsets,
+                corr.pixels,
+                pix_depth,
+                K,
+                R_gt,
+                t_gt,
+                valid=corr_valid,
+                reduction="none",
+            )
+            offset = _per_sample_mean(off, corr_valid & (pix_depth > 0))
+            x = x + offsets
+        else:  # the no-DCT model: the matched points as they are, no offset loss
+            x, offset = _gather(points, corr.point_idx), zero
         csd, converged = zero, image.new_ones(())
         if cfg.gamma > 0:
-            csd, converged = self._csd_term(
-                image, points, K, depth, x + offsets, corr, corr_valid, generator
-            )
+            csd, converged = self._csd_term(image, points, K, depth, x, corr, corr_valid, generator)
         loss = cfg.alpha * (coarse + fine) + cfg.beta * offset + cfg.gamma * csd
         return ModelOutput(loss, coarse, fine, offset, csd, converged)
 
@@ -490,6 +554,7 @@ class ReferenceModel(nn.Module):
         image: torch.Tensor,
         points: torch.Tensor,
         K: torch.Tensor,
+        depth: torch.Tensor | None = None,
         *,
         use_dct: bool | None = None,
         generator: torch.Generator | None = None,
@@ -503,6 +568,8 @@ class ReferenceModel(nn.Module):
             image: :math:`(B, 3, H, W)` RGB in ``[0, 1]``.
             points: :math:`(B, N, 3)` clouds.
             K: :math:`(B, 3, 3)` intrinsics.
+            depth: :math:`(B, 1, H, W)` the image's own depth (0 where missing); required
+                with ``image_input = "rgbd"``, ignored otherwise.
             use_dct: override ``config.use_dct``.
             generator: RANSAC's random draws.
             patch_pairs: ``(patch_idx, node_idx)``, each :math:`(B, K)` int64, to use in
@@ -530,8 +597,11 @@ class ReferenceModel(nn.Module):
         if pose_prior is not None and sigma == 0:
             raise ValueError("pose_prior: needs a prior sigma > 0 (prior_sigma or the config's)")
         b = image.shape[0]
-        e = self._encode(image, points, K)
+        lift_gen = torch.Generator(device=image.device).manual_seed(0)  # deterministic lifting
+        e = self._encode(image, points, K, depth, lift_gen)
         sim = e["c2"] @ e["c3"].transpose(1, 2)
+        if e["patch_valid"] is not None:  # image patches without depth are never matched
+            sim = sim.masked_fill(~e["patch_valid"][..., None], -10.0)
         if sigma > 0:
             if pose_prior is None:
                 eye = torch.eye(3, dtype=sim.dtype, device=sim.device)

@@ -23,10 +23,11 @@ import math
 import os
 import sys
 import time
+from collections.abc import Iterator
 from dataclasses import asdict, dataclass, fields
 from importlib import resources
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import Any, Literal, NamedTuple
 
 import torch
 
@@ -35,7 +36,7 @@ if sys.version_info >= (3, 11):
 else:  # pragma: no cover
     import tomli as tomllib
 
-from ..data import MatrDataset, Sample, SyntheticPairs
+from ..data import MatrDataset, Sample, SyntheticPairs, SyntheticStream
 from ..metrics import (
     RegistrationEvaluator,
     inlier_ratio,
@@ -52,6 +53,7 @@ __all__ = [
     "DataConfig",
     "PreparedPairs",
     "TrainConfig",
+    "collate_batch",
     "evaluate",
     "evaluate_command",
     "load_checkpoint",
@@ -62,7 +64,7 @@ __all__ = [
     "train",
 ]
 
-_KINDS = ("synthetic", "matr")
+_KINDS = ("synthetic", "stream", "matr")
 
 
 def _from_dict(cls: Any, values: dict[str, Any], table: str) -> Any:
@@ -78,10 +80,14 @@ class DataConfig:
     """The ``[data]`` table.
 
     Attributes:
-        kind: ``"synthetic"`` (generated in memory) or ``"matr"`` (a 2D3D-MATR layout folder,
+        kind: ``"synthetic"`` (a fixed set generated in memory), ``"stream"`` (training
+            pairs of ever new scenes, :class:`~diffreg_ops.data.SyntheticStream`, generated
+            in ``workers`` DataLoader processes) or ``"matr"`` (a 2D3D-MATR layout folder,
             e.g. written by ``diffreg-ops make-data``).
         root: the training folder of ``kind = "matr"``.
-        test_root: the evaluation folder of ``kind = "matr"`` (default: ``root``).
+        test_root: the evaluation folder of ``kind = "matr"`` (default: ``root``); with
+            ``kind = "stream"`` an optional evaluation folder (default: synthetic pairs of
+            ``test_seed``).
         image_scale: ``MatrDataset``'s ``image_scale`` (``"auto"``: 7-Scenes' 585/525 for
             its scenes, or a number).
         train_split: split of the training pairs (``matr``).
@@ -95,6 +101,9 @@ class DataConfig:
         height: synthetic image rows.
         width: synthetic image columns.
         num_points: points each cloud is subsampled to (deterministically per pair).
+        workers: DataLoader worker processes generating the stream (``kind = "stream"``;
+            0: in the main process).
+        shuffle_buffer: samples the stream holds and draws from at random.
     """
 
     kind: str = "synthetic"
@@ -112,12 +121,21 @@ class DataConfig:
     height: int = 120
     width: int = 160
     num_points: int = 1024
+    workers: int = 1
+    shuffle_buffer: int = 16
 
     def __post_init__(self) -> None:
         if self.kind not in _KINDS:
             raise ValueError(f"[data] kind: expected one of {_KINDS}, got {self.kind!r}")
         if self.kind == "matr" and not self.root:
             raise ValueError("[data] root: required for kind = 'matr'")
+        if self.kind in ("synthetic", "stream") and self.seed == self.test_seed:
+            raise ValueError(
+                f"[data] seed: the training scenes must differ from the held-out ones "
+                f"(test_seed), both are {self.seed}"
+            )
+        if self.workers < 0:
+            raise ValueError(f"[data] workers: expected >= 0, got {self.workers}")
 
 
 @dataclass
@@ -241,17 +259,51 @@ class PreparedPairs(torch.utils.data.Dataset[Sample]):
 
     def batch(self, indices: list[int]) -> Batch:
         """Collate the items ``indices`` into a :class:`Batch`."""
-        items = [self[i] for i in indices]
-        stack = lambda name: torch.stack([getattr(s, name).float() for s in items])
-        return Batch(
-            stack("image"),
-            stack("points"),
-            stack("K"),
-            stack("depth"),
-            stack("R"),
-            stack("t"),
-            tuple(s.scene for s in items),
-        )
+        return collate_batch([self[i] for i in indices])
+
+
+def collate_batch(items: list[Sample]) -> Batch:
+    """Stack samples whose clouds have one size into a float32 :class:`Batch`."""
+    stack = lambda name: torch.stack([getattr(s, name).float() for s in items])
+    return Batch(
+        stack("image"),
+        stack("points"),
+        stack("K"),
+        stack("depth"),
+        stack("R"),
+        stack("t"),
+        tuple(s.scene for s in items),
+    )
+
+
+def _stream_loader(
+    data: DataConfig, batch_size: int, rank: int, world: int, start_step: int
+) -> Iterator[Batch]:
+    """Batches of the training stream, resumed after ``start_step`` steps without repeats."""
+    workers = max(data.workers, 1)
+    # scenes each sub-stream has used by then, plus what its shuffle buffer held
+    used = start_step * batch_size // (data.pairs_per_scene * workers)
+    start = used + data.shuffle_buffer // data.pairs_per_scene + 2 if start_step else 0
+    stream = SyntheticStream(
+        data.seed,
+        data.pairs_per_scene,
+        num_points=data.num_points,
+        rank=rank,
+        world_size=world,
+        start=start,
+        shuffle_buffer=data.shuffle_buffer,
+        height=data.height,
+        width=data.width,
+    )
+    loader = torch.utils.data.DataLoader(
+        stream,
+        batch_size=batch_size,
+        num_workers=data.workers,
+        collate_fn=collate_batch,
+        persistent_workers=data.workers > 0,
+        prefetch_factor=4 if data.workers > 0 else None,
+    )
+    return iter(loader)
 
 
 def make_dataset(data: DataConfig, split: str) -> PreparedPairs:
@@ -269,7 +321,9 @@ def make_dataset(data: DataConfig, split: str) -> PreparedPairs:
     """
     if split not in ("train", "test"):
         raise ValueError(f"split: expected 'train' or 'test', got {split!r}")
-    if data.kind == "matr":
+    if data.kind == "stream" and split == "train":
+        raise ValueError("kind = 'stream': the training pairs are a stream, not a dataset")
+    if data.kind == "matr" or (data.kind == "stream" and data.test_root):
         name = data.train_split if split == "train" else data.test_split
         root = data.root if split == "train" else (data.test_root or data.root)
         base: Any = MatrDataset(root, name, image_scale=data.image_scale)
@@ -432,9 +486,16 @@ def train(
         start = int(state["step"])
     net: torch.nn.Module = model
     if world > 1:
-        net = torch.nn.parallel.DistributedDataParallel(model)
-    data = make_dataset(data_cfg, "train")
-    n = len(data)
+        # without DCT the offset MLP takes no part in the loss
+        net = torch.nn.parallel.DistributedDataParallel(
+            model, find_unused_parameters=not model_cfg.use_dct
+        )
+    stream = (
+        _stream_loader(data_cfg, train_cfg.batch_size, rank, world, start)
+        if (data_cfg.kind == "stream")
+        else None
+    )
+    data = make_dataset(data_cfg, "train") if stream is None else None
     gb = train_cfg.batch_size * world
     log = None
     if rank == 0:
@@ -445,12 +506,20 @@ def train(
     )
     model.train()
     for step in range(start, train_cfg.steps):
-        epoch, pos = divmod(step * gb, n)
-        perm = torch.randperm(n, generator=torch.Generator().manual_seed(train_cfg.seed + epoch))
-        order = torch.cat((perm, perm))  # wrap within the epoch
-        glob = order[pos : pos + gb].tolist()
-        mine = glob[rank * train_cfg.batch_size : (rank + 1) * train_cfg.batch_size]
-        b = data.batch(mine).to(device)
+        t_data = time.perf_counter()
+        if stream is not None:
+            b = next(stream).to(device)
+        else:
+            assert data is not None
+            n = len(data)
+            epoch, pos = divmod(step * gb, n)
+            perm = torch.randperm(
+                n, generator=torch.Generator().manual_seed(train_cfg.seed + epoch)
+            )
+            order = torch.cat((perm, perm))  # wrap within the epoch
+            glob = order[pos : pos + gb].tolist()
+            mine = glob[rank * train_cfg.batch_size : (rank + 1) * train_cfg.batch_size]
+            b = data.batch(mine).to(device)
         gen = torch.Generator().manual_seed(train_cfg.seed * 7919 + step * 101 + rank)
         t0 = time.perf_counter()
         res = net(b.image, b.points, b.K, b.depth, b.R, b.t, generator=gen)
@@ -467,7 +536,10 @@ def train(
             bar.update(1)
             if log is not None and ((step + 1) % train_cfg.log_every == 0 or step == start):
                 vals.update(
-                    step=step + 1, lr=opt.param_groups[0]["lr"], sec=time.perf_counter() - t0
+                    step=step + 1,
+                    lr=opt.param_groups[0]["lr"],
+                    sec=time.perf_counter() - t0,
+                    data_sec=t0 - t_data,
                 )
                 log.write(json.dumps(vals) + "\n")
                 log.flush()
@@ -492,6 +564,7 @@ def evaluate(
     device: str | torch.device = "cpu",
     oracle_coarse: bool = False,
     prior_sigma: float | None = None,
+    protocol: Literal["diffreg", "2d3dmatr"] = "diffreg",
 ) -> RegistrationEvaluator:
     """Register every pair of ``data`` and collect the paper's metrics per scene.
 
@@ -512,6 +585,8 @@ def evaluate(
             everything after the coarse level on its own.
         prior_sigma: override ``model.config.coarse_prior_sigma`` (the identity-pose
             prior on the coarse scores; 0: none).
+        protocol: ``"diffreg"`` (our metric definitions) or ``"2d3dmatr"`` (2D3D-MATR's
+            ``eval.py``: see :class:`~diffreg_ops.metrics.EvaluationProtocol`).
 
     Returns:
         A filled :class:`~diffreg_ops.metrics.RegistrationEvaluator` (``.table()`` prints the
@@ -520,12 +595,14 @@ def evaluate(
     from tqdm import tqdm
 
     model = model.to(device).eval()
-    ev = RegistrationEvaluator()
+    ev = RegistrationEvaluator(protocol=protocol)
+    p = ev.protocol
     gen = torch.Generator(device=device).manual_seed(seed)
     for start in tqdm(range(0, len(data), batch_size), desc="eval", disable=not progress):
         b = data.batch(list(range(start, min(start + batch_size, len(data))))).to(
             torch.device(device)
         )
+        rgbd = model.config.image_input == "rgbd"
         groups = model.point_encoder(b.points).groups
         gt = patch_overlaps(b.points, groups, b.depth, b.K, b.R, b.t)
         o = torch.minimum(gt.overlap_2d, gt.overlap_3d)
@@ -538,6 +615,7 @@ def evaluate(
             b.image,
             b.points,
             b.K,
+            b.depth if rgbd else None,
             use_dct=use_dct,
             generator=gen,
             patch_pairs=pairs,
@@ -547,11 +625,21 @@ def evaluate(
         u = (reg.pixels[..., 0] / 2).round().long()
         v = (reg.pixels[..., 1] / 2).round().long()
         pix_depth = fine_depth[torch.arange(b.image.shape[0])[:, None], v, u]
-        ir = inlier_ratio(reg.points_3d, reg.pixels, pix_depth, b.K, b.R, b.t)
+        ir = inlier_ratio(
+            reg.points_3d,
+            reg.pixels,
+            pix_depth,
+            b.K,
+            b.R,
+            b.t,
+            invalid_depth=p.invalid_depth,
+            depth_limit=p.depth_limit,
+        )
         rmse = registration_rmse(b.points, reg.R, reg.t, b.R, b.t)
         ov = o[torch.arange(o.shape[0])[:, None], reg.patch_idx, reg.node_idx]
-        pir = patch_inlier_ratio(ov)
-        rre = relative_rotation_error(reg.R, b.R)
+        pairs_idx = (reg.patch_idx, reg.node_idx) if p.pir_unique_pairs else None
+        pir = patch_inlier_ratio(ov, threshold=p.pir_threshold, pair_indices=pairs_idx)
+        rre = relative_rotation_error(reg.R, b.R, method=p.rre_method)
         rte = relative_translation_error(reg.t, b.t)
         for i, scene in enumerate(b.scene):
             ev.add(
@@ -573,6 +661,7 @@ def evaluate_command(
     out: Any = None,
     oracle_coarse: bool = False,
     prior_sigma: float | None = None,
+    protocol: Literal["diffreg", "2d3dmatr"] = "diffreg",
 ) -> int:
     """``diffreg-ops eval``: print the paper's table of a checkpoint on the held-out pairs.
 
@@ -586,6 +675,8 @@ def evaluate_command(
             :func:`evaluate`).
         prior_sigma: the identity-pose prior on the coarse scores; ``None``: the config's
             ``coarse_prior_sigma`` (an inference switch, as ``use_dct``).
+        protocol: the metric definitions, ``"diffreg"`` or ``"2d3dmatr"`` (see
+            :func:`evaluate`).
 
     Returns:
         0.
@@ -612,6 +703,7 @@ def evaluate_command(
         device=_device(train_cfg.device),
         oracle_coarse=oracle_coarse,
         prior_sigma=prior_sigma,
+        protocol=protocol,
     )
     s = ev.summary()
     print(ev.table(), file=out)
