@@ -180,3 +180,11 @@ def test_rgbd_training_on_the_stream_resumes_and_evaluates(
     capsys.readouterr()
     assert main(["eval", str(cfg), str(tmp_path / "s" / "last.pt"), "--no-progress"]) == 0
     assert "2 pairs" in capsys.readouterr().out
+    # another held-out folder in place of the config's
+    folder = tmp_path / "held_out"
+    make = ["make-data", "--out", str(folder), "--scenes", "1", "--pairs-per-scene", "3"]
+    assert main([*make, "--seed", "7", "--split", "test", "--size", "48x64"]) == 0
+    capsys.readouterr()
+    ckpt = str(tmp_path / "s" / "last.pt")
+    assert main(["eval", str(cfg), ckpt, "--no-progress", "--test-root", str(folder)]) == 0
+    assert "3 pairs" in capsys.readouterr().out

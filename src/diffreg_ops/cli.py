@@ -178,6 +178,7 @@ def _eval(args: argparse.Namespace) -> int:
             oracle_coarse=args.oracle_coarse,
             prior_sigma=args.prior_sigma,
             protocol=args.protocol,
+            test_root=args.test_root,
         )
     except (FileNotFoundError, ValueError) as exc:
         print(f"diffreg-ops eval: {exc}", file=sys.stderr)
@@ -276,6 +277,11 @@ def build_parser() -> argparse.ArgumentParser:
         choices=("diffreg", "2d3dmatr"),
         default="diffreg",
         help="metric definitions: ours (default) or 2D3D-MATR's eval.py (the papers' tables)",
+    )
+    ev.add_argument(
+        "--test-root",
+        default=None,
+        help="a held-out folder (2D3D-MATR layout) in place of the config's test_root",
     )
     ev.add_argument("--no-progress", action="store_true", help="no progress bar")
     ev.set_defaults(func=_eval)

@@ -85,9 +85,9 @@ class DataConfig:
             in ``workers`` DataLoader processes) or ``"matr"`` (a 2D3D-MATR layout folder,
             e.g. written by ``diffreg-ops make-data``).
         root: the training folder of ``kind = "matr"``.
-        test_root: the evaluation folder of ``kind = "matr"`` (default: ``root``); with
-            ``kind = "stream"`` an optional evaluation folder (default: synthetic pairs of
-            ``test_seed``).
+        test_root: the folder of the held-out pairs (2D3D-MATR layout, split
+            ``test_split``), for any kind; default: ``root`` for ``kind = "matr"``, and
+            synthetic pairs of ``test_seed`` otherwise.
         image_scale: ``MatrDataset``'s ``image_scale`` (``"auto"``: 7-Scenes' 585/525 for
             its scenes, or a number).
         train_split: split of the training pairs (``matr``).
@@ -323,10 +323,11 @@ def make_dataset(data: DataConfig, split: str) -> PreparedPairs:
         raise ValueError(f"split: expected 'train' or 'test', got {split!r}")
     if data.kind == "stream" and split == "train":
         raise ValueError("kind = 'stream': the training pairs are a stream, not a dataset")
-    if data.kind == "matr" or (data.kind == "stream" and data.test_root):
-        name = data.train_split if split == "train" else data.test_split
-        root = data.root if split == "train" else (data.test_root or data.root)
-        base: Any = MatrDataset(root, name, image_scale=data.image_scale)
+    if split == "test" and (data.test_root or data.kind == "matr"):
+        root = data.test_root or data.root  # a folder of held-out pairs, for any kind
+        base: Any = MatrDataset(root, data.test_split, image_scale=data.image_scale)
+    elif data.kind == "matr":
+        base = MatrDataset(data.root, data.train_split, image_scale=data.image_scale)
     elif split == "train":
         base = SyntheticPairs(
             data.scenes, data.pairs_per_scene, data.seed, height=data.height, width=data.width
@@ -662,6 +663,7 @@ def evaluate_command(
     oracle_coarse: bool = False,
     prior_sigma: float | None = None,
     protocol: Literal["diffreg", "2d3dmatr"] = "diffreg",
+    test_root: str | None = None,
 ) -> int:
     """``diffreg-ops eval``: print the paper's table of a checkpoint on the held-out pairs.
 
@@ -677,6 +679,8 @@ def evaluate_command(
             ``coarse_prior_sigma`` (an inference switch, as ``use_dct``).
         protocol: the metric definitions, ``"diffreg"`` or ``"2d3dmatr"`` (see
             :func:`evaluate`).
+        test_root: a held-out folder (2D3D-MATR layout, split ``test_split``) in place of
+            the config's (e.g. a second held-out seed).
 
     Returns:
         0.
@@ -692,6 +696,8 @@ def evaluate_command(
         use_dct = model_cfg.use_dct  # the config's inference switch (the no-DCT ablation)
     if prior_sigma is None:
         prior_sigma = model_cfg.coarse_prior_sigma
+    if test_root is not None:
+        data_cfg.test_root = test_root
     data = make_dataset(data_cfg, "test")
     t0 = time.perf_counter()
     ev = evaluate(
