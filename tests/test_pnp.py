@@ -11,20 +11,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import diffreg_ops as dro
-from diffreg_ops import pnp as pnp_module
+from diffreg_ops import _pnp_backward as backward
+from diffreg_ops import _pnp_solver as solver
 from diffreg_ops._pnp_init import _horn_rotation, initial_pose, is_finite, nearest_rotation
-from diffreg_ops.pnp import (
-    _geometry,
-    _geometry_at,
-    _homogeneous,
-    _is_stationary,
-    _levenberg_marquardt,
-    _linearize,
-    _rotation_log,
-    _stationarity_vjp,
-    _well_conditioned,
-    exact_hessian,
-)
 
 from .helpers import gradcheck
 
@@ -127,13 +116,13 @@ def test_rotation_log_matches_matrix_to_axis_angle() -> None:
     axis = torch.nn.functional.normalize(torch.randn(64, 3, dtype=F64, generator=g), dim=-1)
     for angle in (0.0, 1e-9, 1e-5, 0.3, 2.0, 2.5, math.pi - 1e-6, math.pi):
         R = dro.axis_angle_to_matrix(angle * axis)
-        torch.testing.assert_close(_rotation_log(R), dro.matrix_to_axis_angle(R))
+        torch.testing.assert_close(solver.rotation_log(R), dro.matrix_to_axis_angle(R))
     # all regimes in one batch (the near-pi samples are selected per sample)
     angle = torch.rand(64, 1, dtype=F64, generator=g) * math.pi
     angle[::5] = math.pi
     angle[1::5] = 0.0
     R = dro.axis_angle_to_matrix(angle * axis)
-    out = _rotation_log(R)
+    out = solver.rotation_log(R)
     torch.testing.assert_close(out, dro.matrix_to_axis_angle(R))
     torch.testing.assert_close(dro.axis_angle_to_matrix(out), R)
 
@@ -175,23 +164,27 @@ def test_is_finite_matches_isfinite() -> None:
     assert torch.equal(is_finite(a.float()), torch.isfinite(a.float()))
 
 
-def _solver_case(case: str, w: torch.Tensor | None = None) -> tuple:
-    """A case of CASES (B=8, N=50) laid out for the solver, its start and its solution."""
+def _solver_case(
+    case: str, w: torch.Tensor | None = None
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, solver.Steps]:
+    """A case of CASES (B=8, N=50) laid out for the solver, and the solver's steps from the
+    closed-form start."""
     x, uv, K, _, _ = make_problem(B=8, N=50, seed=7, **CASES[case])
     xT, uvT, Kb = x.mT.contiguous(), uv.mT.contiguous(), K.expand(8, 3, 3)
     R0, t0 = initial_pose(xT, uvT, Kb, None)
-    solution = _levenberg_marquardt(_homogeneous(xT), uvT, Kb, w, R0, t0, 50, 4)
-    return xT, uvT, Kb, solution
+    steps = solver.levenberg_marquardt(solver.homogeneous(xT), uvT, Kb, w, R0, t0, 50, 4)
+    return xT, uvT, Kb, steps
 
 
 @pytest.mark.parametrize("case", list(CASES))
 def test_solver_decrement_reuse_agrees_with_a_fresh_solve(case: str) -> None:
     # the solver hands back its last (damped) decrement only where it may stand for the
     # undamped one; `converged`'s stationarity test must then decide as a fresh solve does
-    _, lin, dec, _ = _solver_case(case)[3]
+    steps = _solver_case(case)[3]
+    lin, dec = steps.lin, steps.decrement
     assert dec is not None  # these problems all end with tiny damping
-    fresh = _is_stationary(lin, 50, rtol=1e-8, atol=1e-16)
-    reused = _is_stationary(lin, 50, rtol=1e-8, atol=1e-16, decrement=dec)
+    fresh = solver.is_stationary(lin, 50, rtol=1e-8, atol=1e-16)
+    reused = solver.is_stationary(lin, 50, rtol=1e-8, atol=1e-16, decrement=dec)
     assert torch.equal(fresh, reused) and bool(fresh.all())
 
 
@@ -199,41 +192,35 @@ def test_solver_decrement_reuse_agrees_with_a_fresh_solve(case: str) -> None:
 def test_solver_rows_are_the_geometry_at_its_solution(case: str) -> None:
     # with unit weights the solver hands back its last per-point rows where they are at the
     # returned pose; the backward's geometry from them equals the one computed afresh
-    xT, uvT, Kb, (Rt, _, _, rows) = _solver_case(case)
+    xT, uvT, Kb, steps = _solver_case(case)
+    Rt, rows = steps.Rt, steps.rows
     assert rows is not None
-    got = _geometry_at(rows[:, :4], Kb, r=rows[:, 9:])
-    ref = _geometry(xT, uvT, Kb, Rt[..., :3], Rt[..., 3])
+    got = backward.geometry_at(rows[:, :4], Kb, r=rows[:, 9:])
+    ref = backward.geometry(xT, uvT, Kb, Rt[..., :3], Rt[..., 3])
     for name in ("left", "r", "p"):
         torch.testing.assert_close(getattr(got, name), getattr(ref, name), rtol=1e-12, atol=1e-9)
     w = torch.ones(8, 50, dtype=F64)  # weighted rows carry sqrt(w): not handed back
-    assert _solver_case(case, w)[3][3] is None
+    assert _solver_case(case, w)[3].rows is None
 
 
-def test_backward_from_the_solver_rows_equals_the_recomputed_one(
-    monkeypatch: pytest.MonkeyPatch,
-) -> None:
+def test_backward_from_the_solver_rows_equals_the_recomputed_one() -> None:
+    # the solver hands its rows at the solution to the backward, which reads its geometry
+    # from them; without them it recomputes the geometry: the same gradients
     x, uv, K, _, _ = make_problem(B=4, N=30, noise=1.0, seed=3)
-
-    def grads() -> list[torch.Tensor]:
-        ins = [x.clone().requires_grad_(), uv.clone().requires_grad_(), K.clone().requires_grad_()]
-        sol = dro.bpnp(*ins)
-        (sol.R.sum() + sol.t.sum() + sol.rvec.sum() + sol.cost.sum()).backward()
-        return [a.grad for a in ins]
-
-    handed: list[bool] = []
-    rows_at_pose = pnp_module._rows_at_pose
-
-    def spy(*args: object) -> torch.Tensor | None:
-        rows = rows_at_pose(*args)  # type: ignore[arg-type]
-        handed.append(rows is not None)
-        return rows
-
-    monkeypatch.setattr(pnp_module, "_rows_at_pose", spy)
-    reused = grads()
-    assert handed == [True]  # the backward started from the solver's rows
-    monkeypatch.setattr(pnp_module, "_rows_at_pose", lambda *args: None)
-    recomputed = grads()
-    for a, b in zip(reused, recomputed, strict=True):
+    xh, uvh = solver.homogeneous(x.mT), solver.homogeneous(uv.mT)
+    Kb = K.expand(4, 3, 3)
+    sol = solver.solve(xh, uvh, Kb, None, None, 50, 4)
+    assert sol.rows is not None and bool(sol.converged.all())
+    g = torch.Generator().manual_seed(8)
+    upstream = backward.Upstream(*(torch.randn(a.shape, generator=g, dtype=F64) for a in sol[:4]))
+    needs = backward.Needs()
+    reused = backward.pose_vjp(xh, uvh, Kb, None, sol, upstream, needs, "exact")
+    recomputed = backward.pose_vjp(
+        xh, uvh, Kb, None, sol._replace(rows=None), upstream, needs, "exact"
+    )
+    assert reused[3] is None and recomputed[3] is None  # unit weights: no weight gradient
+    for a, b in zip(reused[:3], recomputed[:3], strict=True):
+        assert a is not None and b is not None
         torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-12)
 
 
@@ -246,8 +233,8 @@ def test_one_camera_and_per_sample_cameras_agree() -> None:
     per_sample = dro.bpnp(x, uv, K.expand(3, 3, 3).contiguous())
     torch.testing.assert_close(one.R, per_sample.R, rtol=0, atol=1e-12)
     torch.testing.assert_close(one.cost, per_sample.cost, rtol=1e-12, atol=0)
-    cached = pnp_module._shared_moment_map(K[0, 0].item(), K[1, 1].item(), 0.7, F64, K.device)
-    torch.testing.assert_close(cached, pnp_module._moment_map(K[None])[0], rtol=0, atol=0)
+    cached = solver.shared_moment_map(K[0, 0].item(), K[1, 1].item(), 0.7, F64, K.device)
+    torch.testing.assert_close(cached, solver.moment_map(K[None])[0], rtol=0, atol=0)
 
 
 def test_zero_weight_point_behind_the_camera_gets_zero_weight_gradient() -> None:
@@ -274,7 +261,7 @@ def test_well_conditioned_is_the_scaled_eigenvalue_test() -> None:
     H[:, :, 0] *= 1e3
     d = torch.diagonal(H, dim1=-2, dim2=-1).rsqrt()
     ref = torch.linalg.eigvalsh(H * d[:, :, None] * d[:, None, :])[:, 0] > 1e-10
-    assert torch.equal(_well_conditioned(H), ref)
+    assert torch.equal(solver.well_conditioned(H), ref)
     assert 0 < int(ref.sum()) < 200
 
 
@@ -332,8 +319,8 @@ def test_exact_hessian_and_gradient_match_autograd() -> None:
     K[0, 1] = 2.0  # skew
     Kb = K.expand(2, 3, 3)
     w = 0.5 + torch.rand(2, 20, dtype=F64, generator=torch.Generator().manual_seed(2))
-    H = exact_hessian(x.mT, uv.mT, Kb, w, R, t)
-    lin = _linearize(x.mT, uv.mT, Kb, w, R, t)
+    H = backward.exact_hessian(x.mT, uv.mT, Kb, w, R, t)
+    lin = solver.linearize(x.mT, uv.mT, Kb, w, R, t)
     for b in range(2):
 
         def cost(xi: torch.Tensor, b: int = b) -> torch.Tensor:
@@ -374,12 +361,12 @@ def test_closed_form_vjp_matches_autograd_of_the_stationarity() -> None:
     Kb = K.expand(2, 3, 3).clone()
     w = 0.5 + torch.rand(2, 15, dtype=F64, generator=torch.Generator().manual_seed(4))
     v = torch.randn(2, 6, dtype=F64, generator=torch.Generator().manual_seed(5))
-    leaves = [a.clone().requires_grad_() for a in (x.mT, uv.mT, Kb, w)]
-    S = _stationarity_reference(*leaves, R, t, v)
+    leaves = [a.clone().requires_grad_() for a in (x, uv, Kb, w)]
+    S = _stationarity_reference(leaves[0].mT, leaves[1].mT, *leaves[2:], R, t, v)
     expected = list(torch.autograd.grad(S, leaves))
     # the model reads only fx, s, cx, fy, cy of K (K[1, 0] is assumed zero)
     expected[2][:, 1, 0] = 0.0
-    got = _stationarity_vjp(x.mT, uv.mT, Kb, w, R, t, v)
+    got = backward.stationarity_vjp(backward.geometry(x.mT, uv.mT, Kb, R, t), Kb, w, R, v)
     for e, g in zip(expected, got, strict=True):
         torch.testing.assert_close(g, e, rtol=1e-10, atol=1e-10)
 
@@ -590,10 +577,25 @@ def test_gradient_descent_through_the_layer_recovers_the_points() -> None:
     assert math.isfinite(final)
 
 
-@pytest.mark.cuda
-def test_cuda_matches_cpu() -> None:
+def test_no_double_backward() -> None:
+    # the backward is once_differentiable: a gradient taken with create_graph=True has no
+    # graph back to the points, and differentiating it raises
+    x, uv, K, _, _ = make_problem(B=1, N=8, noise=1.0, seed=1)
+    xr = x.clone().requires_grad_()
+    (g,) = torch.autograd.grad(dro.bpnp(xr, uv, K).t.sum(), xr, create_graph=True)
+    assert not g.requires_grad
+    probe = torch.ones(1, 3, dtype=F64, requires_grad=True)
+    (g,) = torch.autograd.grad((dro.bpnp(xr, uv, K).t * probe).sum(), xr, create_graph=True)
+    with pytest.raises(RuntimeError, match="once_differentiable"):
+        g.sum().backward()
+
+
+def test_device_matches_cpu(device: torch.device) -> None:
     x, uv, K, _, _ = make_problem(B=3, N=50, noise=1.0, seed=14)
     cpu = dro.bpnp(x, uv, K)
-    gpu = dro.bpnp(x.cuda(), uv.cuda(), K.cuda())
-    torch.testing.assert_close(gpu.R.cpu(), cpu.R, atol=1e-9, rtol=0)
-    assert gpu.converged.device.type == "cuda"
+    xd, uvd = x.to(device).requires_grad_(), uv.to(device).requires_grad_()
+    on = dro.bpnp(xd, uvd, K.to(device))
+    torch.testing.assert_close(on.R.cpu(), cpu.R, atol=1e-9, rtol=0)
+    assert on.converged.device.type == device.type and bool(on.converged.all())
+    (on.R.sum() + on.t.sum()).backward()
+    assert xd.grad is not None and xd.grad.device.type == device.type

@@ -9,14 +9,20 @@ cost nothing on CUDA (no host synchronisation).
 
 from __future__ import annotations
 
+import numbers
 from collections.abc import Sequence
+from typing import Any, get_args
 
 import torch
 
 __all__ = [
     "ShapeError",
     "check_batched",
+    "check_bool_mask",
+    "check_choice",
+    "check_correspondences",
     "check_float",
+    "check_image_size",
     "check_intrinsics",
     "check_like",
     "check_shape",
@@ -167,3 +173,103 @@ def check_intrinsics(
     check_float(K, name)
     check_like(K, name, ref, ref_name)
     return K.expand(batch, 3, 3)
+
+
+def check_choice(value: object, name: str, options: Any) -> None:
+    """Raise ValueError unless ``value`` is one of the options of a ``Literal`` type.
+
+    Args:
+        value: the argument to check.
+        name: the argument's name, used in the error message.
+        options: a ``typing.Literal[...]`` type; the message lists its values.
+
+    Raises:
+        ValueError: ``value`` is not one of them.
+    """
+    choices = get_args(options)
+    if value not in choices:
+        raise ValueError(f"{name}: expected one of {', '.join(map(repr, choices))}, got {value!r}")
+
+
+def check_bool_mask(
+    mask: torch.Tensor, name: str, spec: Sequence[Dim], dims: dict[str, int] | None = None
+) -> dict[str, int]:
+    """Check a bool mask's shape (as :func:`check_shape`) and dtype.
+
+    Args:
+        mask: the argument to check.
+        name: the argument's name, used in the error message.
+        spec: its shape, as for :func:`check_shape`.
+        dims: named sizes bound so far; updated in place.
+
+    Returns:
+        The updated ``dims``.
+
+    Raises:
+        ShapeError: not a tensor, or the wrong shape.
+        ValueError: not of dtype ``torch.bool``.
+    """
+    dims = check_shape(mask, name, spec, dims)
+    if mask.dtype != torch.bool:
+        raise ValueError(f"{name}: expected a bool tensor, got dtype {mask.dtype}")
+    return dims
+
+
+def check_image_size(size: object, name: str, min_size: int = 1) -> tuple[int, int]:
+    """Check an image size ``(H, W)`` of two ints (Python or NumPy) ``>= min_size``.
+
+    Args:
+        size: the argument to check: a sequence of two ints.
+        name: the argument's name, used in the error message.
+        min_size: the smallest height and width accepted.
+
+    Returns:
+        ``(H, W)`` as Python ints.
+
+    Raises:
+        ValueError: not two ints, a bool among them, or one below ``min_size``.
+    """
+    if (
+        not isinstance(size, Sequence)
+        or isinstance(size, str)
+        or len(size) != 2
+        or not all(
+            isinstance(s, numbers.Integral) and not isinstance(s, bool) and int(s) >= min_size
+            for s in size
+        )
+    ):
+        raise ValueError(f"{name}: expected (H, W), two ints >= {min_size}, got {size!r}")
+    return int(size[0]), int(size[1])
+
+
+def check_correspondences(
+    points_3d: torch.Tensor, points_2d: torch.Tensor, K: torch.Tensor, min_points: int, what: str
+) -> tuple[dict[str, int], torch.Tensor]:
+    """Check 2D-3D correspondences and their intrinsics.
+
+    Args:
+        points_3d: :math:`(B, N, 3)` float points.
+        points_2d: :math:`(B, N, 2)` pixels, same dtype and device.
+        K: :math:`(3, 3)`, :math:`(1, 3, 3)` or :math:`(B, 3, 3)` intrinsics.
+        min_points: the smallest ``N`` accepted.
+        what: the method's name in the message (``"PnP"``).
+
+    Returns:
+        The bound sizes ``{"B", "N"}`` and a :math:`(B, 3, 3)` view of ``K``.
+
+    Raises:
+        ShapeError: wrong shapes, ``N < min_points`` or ``B = 0``.
+        ValueError: non-float dtype, dtype/device mismatch.
+    """
+    dims: dict[str, int] = {}
+    check_shape(points_3d, "points_3d", ("B", "N", 3), dims)
+    check_shape(points_2d, "points_2d", ("B", "N", 2), dims)
+    check_float(points_3d, "points_3d")
+    check_like(points_2d, "points_2d", points_3d, "points_3d")
+    if dims["N"] < min_points:
+        raise ShapeError(
+            f"points_3d: {what} needs N >= {min_points} points, got shape {tuple(points_3d.shape)}"
+        )
+    if dims["B"] < 1:
+        raise ShapeError(f"points_3d: {what} needs a batch of B >= 1, got shape (0, N, 3)")
+    return dims, check_intrinsics(K, dims["B"], points_3d, ref_name="points_3d")

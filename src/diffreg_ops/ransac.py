@@ -18,8 +18,9 @@ from typing import NamedTuple
 
 import torch
 
+from ._checks import check_correspondences
 from ._pnp_init import initial_pose
-from .pnp import bpnp, check_correspondences
+from .pnp import bpnp
 
 __all__ = ["RansacSolution", "pnp_ransac"]
 
