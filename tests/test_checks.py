@@ -2,15 +2,22 @@
 
 from __future__ import annotations
 
+from typing import Literal
+
+import numpy as np
 import pytest
 import torch
 
 from diffreg_ops import ShapeError
 from diffreg_ops._checks import (
     check_batched,
+    check_bool_mask,
+    check_choice,
     check_float,
+    check_image_size,
     check_intrinsics,
     check_like,
+    check_pose,
     check_shape,
 )
 
@@ -59,3 +66,42 @@ def test_check_intrinsics_broadcasts() -> None:
         check_intrinsics(torch.eye(3).expand(2, 3, 3), 4, ref)
     with pytest.raises(ValueError, match="K: expected a floating-point"):
         check_intrinsics(torch.eye(3, dtype=torch.long), 4, ref)
+
+
+def test_check_choice_lists_the_literal_options() -> None:
+    Mode = Literal["fast", "exact"]
+    check_choice("exact", "mode", Mode)
+    with pytest.raises(ValueError, match="mode: expected one of 'fast', 'exact', got 'slow'"):
+        check_choice("slow", "mode", Mode)
+
+
+def test_check_bool_mask_checks_shape_and_dtype() -> None:
+    dims = check_bool_mask(torch.zeros(2, 3, dtype=torch.bool), "valid", ("B", "N"))
+    assert dims == {"B": 2, "N": 3}
+    with pytest.raises(ValueError, match="valid: expected a bool tensor, got dtype torch.float32"):
+        check_bool_mask(torch.zeros(2, 3), "valid", ("B", "N"))
+    with pytest.raises(ShapeError, match="valid"):
+        check_bool_mask(torch.zeros(2, 4, dtype=torch.bool), "valid", ("B", "N"), dims)
+
+
+def test_check_image_size() -> None:
+    assert check_image_size((4, 5), "size") == (4, 5)
+    assert check_image_size([np.int64(4), 5], "size") == (4, 5)
+    for bad in ((4,), (4, 0), (4.0, 5), (True, 5), "45", 4):
+        with pytest.raises(ValueError, match="size: expected \\(H, W\\), two ints >= 1"):
+            check_image_size(bad, "size")
+    with pytest.raises(ValueError, match="ints >= 2"):
+        check_image_size((1, 5), "size", min_size=2)
+
+
+def test_check_pose_binds_the_batch() -> None:
+    ref = torch.zeros(2, 5, 3)
+    dims: dict[str, int] = {}
+    check_pose(torch.eye(3).expand(2, 3, 3), torch.zeros(2, 3), ("R", "t"), dims, ref, "x")
+    assert dims == {"B": 2}
+    with pytest.raises(ShapeError, match="t"):
+        check_pose(torch.eye(3).expand(2, 3, 3), torch.zeros(3, 3), ("R", "t"), dims, ref, "x")
+    with pytest.raises(ValueError, match="R: dtype torch.float64 does not match x's dtype"):
+        check_pose(
+            torch.eye(3, dtype=torch.float64)[None], torch.zeros(1, 3), ("R", "t"), {}, ref, "x"
+        )

@@ -145,3 +145,10 @@ def test_device(device: torch.device) -> None:
     dct.to(device)
     out = dct(*(x.to(device) for x in (f3, f2, points, pixels)), K.float().to(device))
     torch.testing.assert_close(out.cpu(), ref)
+
+
+def test_offset_loss_lives_in_dct_and_stays_importable_from_losses() -> None:
+    from diffreg_ops import dct, losses
+
+    assert dro.offset_loss is dct.offset_loss is losses.offset_loss
+    assert dro.OffsetLoss is dct.OffsetLoss is losses.OffsetLoss

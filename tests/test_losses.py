@@ -12,6 +12,7 @@ from hypothesis import strategies as st
 from pytorch_metric_learning.losses import CircleLoss as PMLCircleLoss
 
 import diffreg_ops as dro
+from diffreg_ops import _circle_kernel as circle_kernel
 from diffreg_ops import losses as losses_module
 
 from .helpers import gradcheck
@@ -79,7 +80,7 @@ def random_problem(
 def block(request: pytest.FixtureRequest, monkeypatch: pytest.MonkeyPatch) -> None:
     """Run a test with tiny row blocks too (many blocks, online column log-sum-exp)."""
     if request.param is not None:
-        monkeypatch.setattr(losses_module, "_CPU_BLOCK_ENTRIES", request.param)
+        monkeypatch.setattr(circle_kernel, "_CPU_BLOCK_ENTRIES", request.param)
 
 
 # --- circle_loss: value and gradient -------------------------------------------------------
@@ -757,12 +758,12 @@ def test_shifted_circle_loss_gradcheck(scales: bool) -> None:
     # fixed weights, which is what autograd differentiates and gradcheck can check
     dist, pos, neg = random_problem(2, 4, 5, seed=6)
     sp = torch.rand(2, 4, 5, dtype=torch.float64, generator=torch.Generator().manual_seed(1))
-    prm = losses_module._CircleParams(0.1, 1.4, 0.1, 1.4, 24.0)
-    w_p, w_n = losses_module._shifted_weights(dist, pos, neg, sp if scales else None, None, prm)
+    prm = circle_kernel.CircleParams(0.1, 1.4, 0.1, 1.4, 24.0)
+    w_p, w_n = circle_kernel.shifted_weights(dist, pos, neg, sp if scales else None, None, prm)
     assert (w_p > 0).any() and (w_n > 0).any()
 
     def fn(x: torch.Tensor) -> torch.Tensor:
-        return losses_module._shifted_circle_per_sample(x, pos, neg, w_p, w_n, prm)[0]
+        return circle_kernel.shifted_circle_per_sample(x, pos, neg, w_p, w_n, prm)[0]
 
     assert gradcheck(fn, (dist,))
     assert torch.autograd.gradgradcheck(fn, (dist.clone().requires_grad_(),))
@@ -781,15 +782,15 @@ def test_shifted_coarse_path_gradcheck() -> None:
     f2, f3, o2, o3 = _coarse_problem(3)
     lo = torch.minimum(o2, o3)
     pos, neg = lo > 0.3, lo < 0.2
-    prm = losses_module._CircleParams(0.1, 1.4, 0.1, 1.4, 40.0)
+    prm = circle_kernel.CircleParams(0.1, 1.4, 0.1, 1.4, 40.0)
     d0 = losses_module._feature_distance(f2, f3, squared=False, eps=1e-8)
-    w_p, w_n = losses_module._shifted_weights(
+    w_p, w_n = circle_kernel.shifted_weights(
         d0[None], pos[None], neg[None], lo.sqrt()[None] * pos[None], None, prm
     )
 
     def fn(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
         d = losses_module._feature_distance(a, b, squared=False, eps=1e-8)
-        return losses_module._shifted_circle_per_sample(
+        return circle_kernel.shifted_circle_per_sample(
             d[None], pos[None], neg[None], w_p, w_n, prm
         )[0]
 

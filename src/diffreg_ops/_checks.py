@@ -11,11 +11,12 @@ from __future__ import annotations
 
 import numbers
 from collections.abc import Sequence
-from typing import Any, get_args
+from typing import Any, Literal, get_args
 
 import torch
 
 __all__ = [
+    "Reduction",
     "ShapeError",
     "check_batched",
     "check_bool_mask",
@@ -25,10 +26,13 @@ __all__ = [
     "check_image_size",
     "check_intrinsics",
     "check_like",
+    "check_pose",
     "check_shape",
 ]
 
 Dim = int | str | None
+# the reductions every loss accepts
+Reduction = Literal["mean", "sum", "none"]
 
 
 class ShapeError(ValueError):
@@ -273,3 +277,24 @@ def check_correspondences(
     if dims["B"] < 1:
         raise ShapeError(f"points_3d: {what} needs a batch of B >= 1, got shape (0, N, 3)")
     return dims, check_intrinsics(K, dims["B"], points_3d, ref_name="points_3d")
+
+
+def check_pose(
+    R: torch.Tensor,
+    t: torch.Tensor,
+    names: tuple[str, str],
+    dims: dict[str, int],
+    ref: torch.Tensor,
+    ref_name: str,
+) -> None:
+    """Check a batch of poses ``R`` :math:`(B, 3, 3)`, ``t`` :math:`(B, 3)` (binding ``B``)
+    with the dtype and device of ``ref``.
+
+    Raises:
+        ShapeError: wrong shapes, or ``B`` differs from the other arguments'.
+        ValueError: dtype/device differs from ``ref``.
+    """
+    check_shape(R, names[0], ("B", 3, 3), dims)
+    check_shape(t, names[1], ("B", 3), dims)
+    check_like(R, names[0], ref, ref_name)
+    check_like(t, names[1], ref, ref_name)

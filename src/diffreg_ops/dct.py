@@ -15,6 +15,9 @@ the matched points along that axis, as the release does (it uses the extent of t
 image's back-projected points, which needs depth; we use the matched 3-D points). The last
 layer is initialised to zero, so the initial offsets are exactly zero and training starts
 from the unrefined matches.
+
+:func:`offset_loss` supervises the offsets: the distance of each moved point from its
+pixel's ground-truth back-projection, plus a penalty on the offset's length.
 """
 
 from __future__ import annotations
@@ -23,10 +26,24 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ._checks import check_float, check_intrinsics, check_like, check_shape
-from .camera import pixel_rays
+from ._checks import (
+    Reduction,
+    check_bool_mask,
+    check_choice,
+    check_float,
+    check_intrinsics,
+    check_like,
+    check_pose,
+    check_shape,
+)
+from .camera import backproject_pixels, pixel_rays, transform_points
 
-__all__ = ["DeformableCorrespondenceTuning", "deformable_correspondence_tuning"]
+__all__ = [
+    "DeformableCorrespondenceTuning",
+    "OffsetLoss",
+    "deformable_correspondence_tuning",
+    "offset_loss",
+]
 
 
 def _extent(points: torch.Tensor, valid: torch.Tensor | None) -> torch.Tensor:
@@ -110,9 +127,7 @@ def deformable_correspondence_tuning(
     check_like(bias_2, "bias_2", points_3d, "points_3d")
     check_intrinsics(K, dims["B"], points_3d, ref_name="points_3d")
     if valid is not None:
-        check_shape(valid, "valid", ("B", "M"), dims)
-        if valid.dtype != torch.bool:
-            raise ValueError(f"valid: expected a bool tensor, got dtype {valid.dtype}")
+        check_bool_mask(valid, "valid", ("B", "M"), dims)
     rays = pixel_rays(pixels, K)
     inputs = torch.cat([feats_3d, feats_2d, points_3d, rays], -1)
     offsets = F.linear(F.relu(F.linear(inputs, weight_1, bias_1)), weight_2, bias_2)
@@ -191,4 +206,138 @@ class DeformableCorrespondenceTuning(nn.Module):
             self.out.bias,
             scale_by_extent=self.scale_by_extent,
             valid=valid,
+        )
+
+
+def offset_loss(
+    points_3d: torch.Tensor,
+    offsets: torch.Tensor,
+    pixels: torch.Tensor,
+    pixel_depth: torch.Tensor,
+    K: torch.Tensor,
+    R_gt: torch.Tensor,
+    t_gt: torch.Tensor,
+    *,
+    mu: float = 0.5,
+    valid: torch.Tensor | None = None,
+    reduction: Reduction = "mean",
+) -> torch.Tensor:
+    r"""Offset loss for Deformable Correspondence Tuning.
+
+    For each correspondence (point :math:`x`, offset :math:`\delta`, pixel
+    :math:`(u, v)` with depth :math:`z`):
+
+    .. math::
+
+        \ell = \big\| R_{gt} (x + \delta) + t_{gt} - z K^{-1} (u, v, 1)^\top \big\|
+        + \mu \|\delta\|,
+
+    the distance (metres) of the moved point from the pixel's back-projection in the
+    camera frame, plus a penalty on the offset length. The default ``mu = 0.5`` is the
+    ratio of the Diff2I2P release's weights (0.2 on the offset norm, 0.4 on the residual).
+    Correspondences whose pixel has no valid depth (:math:`\le 0` or not finite) or that
+    ``valid`` marks False are excluded (they contribute 0 and get a zero gradient). The
+    gradient of a norm at exactly zero is 0 (its subgradient).
+
+    Args:
+        points_3d: :math:`(B, M, 3)` matched points (world/cloud frame).
+        offsets: :math:`(B, M, 3)` predicted offsets :math:`\delta`.
+        pixels: :math:`(B, M, 2)` matched pixels ``(u, v)``.
+        pixel_depth: :math:`(B, M)` ground-truth depth at the pixels.
+        K: :math:`(3, 3)` or :math:`(B, 3, 3)` intrinsics.
+        R_gt: :math:`(B, 3, 3)` ground-truth camera-from-world rotations.
+        t_gt: :math:`(B, 3)` ground-truth translations.
+        mu: weight of :math:`\|\delta\|`.
+        valid: optional bool :math:`(B, M)`: real (not padded) correspondences.
+        reduction: ``"mean"`` (over the counted correspondences of the whole batch; 0 when
+            there are none), ``"sum"`` or ``"none"`` (:math:`(B, M)`, 0 where not counted).
+
+    Returns:
+        A scalar, or :math:`(B, M)` for ``reduction="none"``.
+
+    Raises:
+        ShapeError: shapes that do not agree.
+        ValueError: non-float inputs, dtype/device mismatch, non-bool ``valid``, or an
+            unknown ``reduction``.
+
+    Example:
+        >>> B, M = 2, 10
+        >>> K = torch.tensor([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])
+        >>> R, t = torch.eye(3).expand(B, 3, 3), torch.zeros(B, 3)
+        >>> loss = offset_loss(torch.randn(B, M, 3), torch.zeros(B, M, 3),
+        ...     torch.rand(B, M, 2) * 100, torch.ones(B, M) * 3, K, R, t)
+        >>> loss.shape
+        torch.Size([])
+    """
+    check_choice(reduction, "reduction", Reduction)
+    dims: dict[str, int] = {}
+    check_shape(points_3d, "points_3d", ("B", "M", 3), dims)
+    check_float(points_3d, "points_3d")
+    check_shape(offsets, "offsets", ("B", "M", 3), dims)
+    check_shape(pixels, "pixels", ("B", "M", 2), dims)
+    check_shape(pixel_depth, "pixel_depth", ("B", "M"), dims)
+    for x, n in ((offsets, "offsets"), (pixels, "pixels"), (pixel_depth, "pixel_depth")):
+        check_like(x, n, points_3d, "points_3d")
+    check_pose(R_gt, t_gt, ("R_gt", "t_gt"), dims, points_3d, "points_3d")
+    check_intrinsics(K, dims["B"], points_3d, ref_name="points_3d")
+    usable = torch.isfinite(pixel_depth) & (pixel_depth > 0)
+    if valid is not None:
+        check_bool_mask(valid, "valid", ("B", "M"), dims)
+        usable = usable & valid.to(usable.device)
+    # sanitise the excluded entries first: a NaN there would poison the gradient
+    depth = torch.where(usable, pixel_depth, torch.ones_like(pixel_depth))
+    target = backproject_pixels(pixels, depth, K)
+    moved = transform_points(points_3d + offsets, R_gt, t_gt)
+    residual = torch.where(usable[..., None], moved - target, torch.zeros_like(target))
+    safe_offsets = torch.where(usable[..., None], offsets, torch.zeros_like(offsets))
+    per_corr = torch.linalg.vector_norm(residual, dim=-1) + mu * torch.linalg.vector_norm(
+        safe_offsets, dim=-1
+    )
+    if reduction == "none":
+        return per_corr
+    if reduction == "sum":
+        return per_corr.sum()
+    return per_corr.sum() / usable.sum().clamp_min(1).to(per_corr.dtype)
+
+
+class OffsetLoss(nn.Module):
+    """Module form of :func:`offset_loss`, holding ``mu`` and ``reduction``.
+
+    Args:
+        mu: see :func:`offset_loss`.
+        reduction: see :func:`offset_loss`.
+
+    Example:
+        >>> OffsetLoss(mu=0.2).mu
+        0.2
+    """
+
+    def __init__(self, mu: float = 0.5, reduction: Reduction = "mean") -> None:
+        super().__init__()
+        check_choice(reduction, "reduction", Reduction)
+        self.mu, self.reduction = mu, reduction
+
+    def forward(
+        self,
+        points_3d: torch.Tensor,
+        offsets: torch.Tensor,
+        pixels: torch.Tensor,
+        pixel_depth: torch.Tensor,
+        K: torch.Tensor,
+        R_gt: torch.Tensor,
+        t_gt: torch.Tensor,
+        valid: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """See :func:`offset_loss`."""
+        return offset_loss(
+            points_3d,
+            offsets,
+            pixels,
+            pixel_depth,
+            K,
+            R_gt,
+            t_gt,
+            mu=self.mu,
+            valid=valid,
+            reduction=self.reduction,
         )

@@ -26,402 +26,56 @@ columns; the loss is the mean of the row mean and the column mean, each over the
 (vision3d / GeoTransformer's whole-row log-sum-exps with the masks folded into the weights
 by a :math:`\pm 10^5` shift, and 2D3D-MATR's coarse masks), for comparing with published
 loss values.
-:func:`offset_loss` supervises the offsets predicted by Deformable Correspondence Tuning.
+The per-sample computation is in ``_circle_kernel``; :func:`~diffreg_ops.offset_loss`, which
+supervises the offsets of Deformable Correspondence Tuning, is in :mod:`diffreg_ops.dct`.
+
+One module of ~760 lines: the three circle losses, their shared checks and their modules
+read as one definition (most of the length is their documented options).
 """
 
 from __future__ import annotations
 
-import math
-from typing import Any, Literal, NamedTuple
+from typing import Literal
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
 from ._checks import (
+    Reduction,
     ShapeError,
+    check_bool_mask,
+    check_choice,
     check_float,
     check_intrinsics,
     check_like,
+    check_pose,
     check_shape,
 )
+from ._circle_kernel import (
+    CircleParams,
+    circle_per_sample,
+    compute_dtype,
+    shifted_circle_per_sample,
+    shifted_weights,
+)
 from .camera import backproject_pixels, project_points, transform_points
+
+# (offset_loss lives with the DCT it supervises; kept importable from here, where it was)
+from .dct import OffsetLoss as OffsetLoss
+from .dct import offset_loss as offset_loss
 
 __all__ = [
     "CircleLoss",
     "CoarseCircleLoss",
     "FineCircleLoss",
-    "OffsetLoss",
     "circle_loss",
     "coarse_circle_loss",
     "fine_circle_loss",
-    "offset_loss",
 ]
 
-Reduction = Literal["mean", "sum", "none"]
 Masking = Literal["strict", "shifted"]
-_REDUCTIONS = ("mean", "sum", "none")
-_MASKINGS = ("strict", "shifted")
-# the references push the weights of masked entries to 0 with this shift of the distance
-_REFERENCE_SHIFT = 1e5
-_POS_SCALES = ("sqrt", "linear", "none")
-
-
-class _CircleParams(NamedTuple):
-    pos_margin: float
-    neg_margin: float
-    pos_optimal: float
-    neg_optimal: float
-    log_scale: float
-
-
-def _check_choice(value: str, name: str, choices: tuple[str, ...]) -> None:
-    if value not in choices:
-        raise ValueError(f"{name}: expected one of {', '.join(map(repr, choices))}, got {value!r}")
-
-
-def _compute_dtype(x: torch.Tensor) -> torch.dtype:
-    # half-precision inputs are computed in float32: exp/log-sum-exp overflow fp16 at d ~ 2
-    return torch.float64 if x.dtype == torch.float64 else torch.float32
-
-
-def _masked_logits(
-    x: torch.Tensor,
-    pos: torch.Tensor,
-    neg: torch.Tensor,
-    pos_scales: torch.Tensor | None,
-    neg_scales: torch.Tensor | None,
-    prm: _CircleParams,
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """Differentiable logits with stop-gradient weights, ``-inf`` outside the sets.
-
-    The linear factors clamp ``x`` to the region where the weight is non-zero: this changes
-    no value or gradient there, and keeps ``0 * inf`` from making NaN where the weight is 0
-    (a negative at infinite distance).
-    """
-    g = prm.log_scale
-    xd = x.detach()
-    w_p = (xd - prm.pos_optimal).clamp_min(0.0)
-    w_n = (prm.neg_optimal - xd).clamp_min(0.0)
-    if pos_scales is not None:
-        w_p = w_p * pos_scales
-    if neg_scales is not None:
-        w_n = w_n * neg_scales
-    neg_inf = torch.tensor(-math.inf, dtype=x.dtype, device=x.device)
-    l_p = torch.where(pos, (g * w_p) * (x.clamp_min(prm.pos_optimal) - prm.pos_margin), neg_inf)
-    l_n = torch.where(neg, (g * w_n) * (prm.neg_margin - x.clamp_max(prm.neg_optimal)), neg_inf)
-    return l_p, l_n
-
-
-def _softplus(z: torch.Tensor) -> torch.Tensor:
-    """``log(1 + exp(z))`` exactly (``F.softplus`` turns linear above 20, off by e^-20)."""
-    return torch.logaddexp(z, torch.zeros_like(z))
-
-
-def _direction_coefficients(
-    valid_r: torch.Tensor, valid_c: torch.Tensor, dtype: torch.dtype
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Per-row and per-column weights of each sample's loss, and which samples count.
-
-    A sample's loss is the mean of its row mean and its column mean; where only one
-    direction has valid rows, that direction's mean; where neither, 0.
-    """
-    n_r = valid_r.sum(-1)
-    n_c = valid_c.sum(-1)
-    has_r, has_c = n_r > 0, n_c > 0
-    k = (has_r.to(torch.int64) + has_c.to(torch.int64)).clamp_min(1)
-    coef_r = has_r.to(dtype) / (k * n_r.clamp_min(1)).to(dtype)
-    coef_c = has_c.to(dtype) / (k * n_c.clamp_min(1)).to(dtype)
-    return coef_r, coef_c, has_r | has_c
-
-
-# Row blocks of about this many entries keep every elementwise pass in the CPU cache (a
-# chain of elementwise ops ran ~8x faster in such blocks than on a whole 4096 x 4096 matrix,
-# one core; 2^16-2^18 measured alike). On other devices the whole matrix is one block.
-_CPU_BLOCK_ENTRIES = 1 << 17
-
-
-class _Limits(NamedTuple):
-    big: float  # distances are clamped to [-big, big]
-    off_set: float  # subtracted from logits outside a set: below every logit inside
-    exp_floor: float  # exp() arguments are clamped here (exp(-inf) is slow on CPU)
-
-
-# |logit| <= log_scale * scale * big**2 stays far below off_set; the flushed terms
-# exp(exp_floor) are below 1e-26 (float32) / 1e-260 (float64) of the largest term of a sum,
-# and far enough from the denormal range that products with them stay normal.
-_LIMITS = {
-    torch.float32: _Limits(big=1e15, off_set=1e36, exp_floor=-60.0),
-    torch.float64: _Limits(big=1e100, off_set=1e250, exp_floor=-600.0),
-}
-
-
-def _block_rows(dist: torch.Tensor) -> int:
-    B, M, N = dist.shape
-    if dist.device.type != "cpu":
-        return max(M, 1)
-    return max(1, min(M, _CPU_BLOCK_ENTRIES // max(1, B * N)))
-
-
-class _Block(NamedTuple):
-    l_p: torch.Tensor  # logits, minus off_set outside the set
-    l_n: torch.Tensor
-    u_p: torch.Tensor  # uint8 masks (a view of the bool masks)
-    u_n: torch.Tensor
-    wg_p: torch.Tensor  # log_scale * weight (zeroed outside the set when asked for)
-    wg_n: torch.Tensor
-
-
-def _block(
-    dist: torch.Tensor,
-    pos: torch.Tensor,
-    neg: torch.Tensor,
-    pos_scales: torch.Tensor | None,
-    neg_scales: torch.Tensor | None,
-    rows: slice,
-    prm: _CircleParams,
-    weights: bool,
-) -> _Block:
-    """Logits (and, for the backward, weights) of one block of rows, in the compute dtype.
-
-    Only arithmetic, no select: on CPU ``where``/``masked_fill`` with an irregular bool
-    mask run 20-30x slower than a multiply (branch mispredictions). So the masks are read
-    as uint8 and converted to 0/1 floats, distances are clamped to ``[-big, big]`` (an
-    infinite distance anywhere is harmless) and logits outside a set are pushed below
-    every logit inside it.
-    """
-    cdt = _compute_dtype(dist)
-    lim = _LIMITS[cdt]
-    g = prm.log_scale
-    x = dist[:, rows].to(cdt).clamp(-lim.big, lim.big)
-    u_p, u_n = pos[:, rows].view(torch.uint8), neg[:, rows].view(torch.uint8)
-    out = []
-    for sign, optimal, margin, u, scales in (
-        (1.0, prm.pos_optimal, prm.pos_margin, u_p, pos_scales),
-        (-1.0, prm.neg_optimal, prm.neg_margin, u_n, neg_scales),
-    ):
-        # with s = +1 (positives) / -1 (negatives):  g w = max(g s (x - O), 0)
-        wg = torch.add(_scalar(-sign * g * optimal, x), x, alpha=sign * g).clamp_min_(0.0)
-        if scales is not None:
-            wg.mul_(scales[:, rows].to(cdt))
-        # l = g w s (x - D), with x clamped at the optimum: that changes nothing where the
-        # weight is non-zero, and keeps the product finite where it is 0
-        xc = x.clamp_min(optimal) if sign > 0 else x.clamp_max(optimal)
-        logit = torch.add(_scalar(-sign * margin, x), xc, alpha=sign, out=xc).mul_(wg)
-        logit.add_((1 - u).to(cdt), alpha=-lim.off_set)
-        out.append((logit, wg.mul_(u.to(cdt)) if weights else wg))
-    (l_p, wg_p), (l_n, wg_n) = out
-    return _Block(l_p, l_n, u_p, u_n, wg_p, wg_n)
-
-
-def _scalar(value: float, like: torch.Tensor) -> torch.Tensor:
-    return torch.tensor(value, dtype=like.dtype, device=like.device)
-
-
-def _exp_shifted(logit: torch.Tensor, shift: torch.Tensor, floor: float) -> torch.Tensor:
-    """``exp(logit - shift)`` with the argument clamped at ``floor`` (finite, never above 1
-    inside the set when ``shift`` is the set's maximum)."""
-    return (logit - shift).clamp_min_(floor).exp_()
-
-
-class _CircleLossFunction(torch.autograd.Function):
-    """Per-sample circle loss :math:`(B,)` from :math:`(B, M, N)` distances.
-
-    Both passes sweep the matrix in blocks of rows: the forward keeps exact row
-    log-sum-exps and running (online, rescaled) column log-sum-exps; the backward
-    recomputes the logits block by block. Nothing of size :math:`(M, N)` is saved besides
-    the inputs, and on CPU every pass runs in cache.
-    """
-
-    @staticmethod
-    def forward(
-        dist: torch.Tensor,
-        pos: torch.Tensor,
-        neg: torch.Tensor,
-        pos_scales: torch.Tensor | None,
-        neg_scales: torch.Tensor | None,
-        prm: _CircleParams,
-    ) -> tuple[torch.Tensor, ...]:
-        B, M, N = dist.shape
-        cdt = _compute_dtype(dist)
-        floor = _LIMITS[cdt].exp_floor
-        dev = dist.device
-        lse_r = [torch.zeros(B, M, dtype=cdt, device=dev) for _ in range(2)]
-        has_r = [torch.zeros(B, M, dtype=torch.uint8, device=dev) for _ in range(2)]
-        col_max = [torch.full((B, N), -math.inf, dtype=cdt, device=dev) for _ in range(2)]
-        col_sum = [torch.zeros(B, N, dtype=cdt, device=dev) for _ in range(2)]
-        has_c = [torch.zeros(B, N, dtype=torch.uint8, device=dev) for _ in range(2)]
-        step = _block_rows(dist)
-        for i0 in range(0, M, step):
-            rows = slice(i0, i0 + step)
-            blk = _block(dist, pos, neg, pos_scales, neg_scales, rows, prm, weights=False)
-            for k, (lg, u) in enumerate(((blk.l_p, blk.u_p), (blk.l_n, blk.u_n))):
-                has_row = u.amax(-1)
-                has_r[k][:, rows] = has_row
-                has_c[k] = torch.maximum(has_c[k], u.amax(-2))
-                # rows without an entry in the set get shift 0 (their sum is ignored)
-                m = lg.amax(-1, keepdim=True) * has_row[..., None].to(cdt)
-                s = _exp_shifted(lg, m, floor).sum(-1)
-                lse_r[k][:, rows] = s.log() + m[..., 0]
-                # online column log-sum-exp: rescale the running sum to the new maximum
-                new_max = torch.maximum(col_max[k], lg.amax(-2))
-                s_c = _exp_shifted(lg, new_max[:, None, :], floor).sum(-2)
-                col_sum[k] = col_sum[k] * torch.exp(col_max[k] - new_max) + s_c
-                col_max[k] = new_max
-        valid_r = (has_r[0] & has_r[1]).bool()
-        valid_c = (has_c[0] & has_c[1]).bool()
-        lse_pr, lse_nr = lse_r
-        lse_pc, lse_nc = (s.log() + m for s, m in zip(col_sum, col_max, strict=True))
-        coef_r, coef_c, counted = _direction_coefficients(valid_r, valid_c, cdt)
-        zero = torch.zeros((), dtype=cdt, device=dev)
-        z_r = torch.where(valid_r, lse_pr + lse_nr, zero)
-        z_c = torch.where(valid_c, lse_pc + lse_nc, zero)
-        loss_r = torch.where(valid_r, _softplus(z_r), zero).sum(-1)
-        loss_c = torch.where(valid_c, _softplus(z_c), zero).sum(-1)
-        loss = (coef_r * loss_r + coef_c * loss_c) / prm.log_scale
-        # d loss_b / d z_i = coef * sigmoid(z_i) (the 1/g cancels the g in the logits)
-        sig_r = torch.where(valid_r, coef_r[:, None] * torch.sigmoid(z_r), zero)
-        sig_c = torch.where(valid_c, coef_c[:, None] * torch.sigmoid(z_c), zero)
-        # the lse of an empty set is replaced by a huge value: its row/column does not
-        # count, and exp(logit - lse) must then underflow (to the floor), never overflow
-        huge = torch.tensor(_LIMITS[cdt].off_set, dtype=cdt, device=dev)
-        lses = tuple(
-            torch.where(has.bool(), v, huge)
-            for v, has in zip((lse_pr, lse_nr, lse_pc, lse_nc), (*has_r, *has_c), strict=True)
-        )
-        return (loss, counted, sig_r, sig_c, *lses)
-
-    @staticmethod
-    def setup_context(ctx: Any, inputs: tuple[Any, ...], output: Any) -> None:
-        dist, pos, neg, pos_scales, neg_scales, prm = inputs
-        _, counted, *vectors = output
-        ctx.prm = prm
-        ctx.has_scales = (pos_scales is not None, neg_scales is not None)
-        ctx.mark_non_differentiable(counted, *vectors)
-        scales = [s for s in (pos_scales, neg_scales) if s is not None]
-        ctx.save_for_backward(dist, pos, neg, *scales, *vectors)
-
-    @staticmethod
-    def backward(ctx: Any, grad_loss: torch.Tensor, *_: Any) -> tuple[torch.Tensor | None, ...]:
-        none5 = (None, None, None, None, None)
-        if not ctx.needs_input_grad[0]:
-            return (None, *none5)
-        dist, pos, neg, *rest = ctx.saved_tensors
-        has_sp, has_sn = ctx.has_scales
-        sp = rest.pop(0) if has_sp else None
-        sn = rest.pop(0) if has_sn else None
-        prm: _CircleParams = ctx.prm
-        if torch.is_grad_enabled():
-            # create_graph=True: differentiate a recomputation so that higher derivatives
-            # are exact (the weights stay stop-gradient there too)
-            with torch.enable_grad():
-                loss = _circle_per_sample_autograd(dist, pos, neg, sp, sn, prm)[0]
-                (grad,) = torch.autograd.grad(loss, dist, grad_loss, create_graph=True)
-            return (grad, *none5)
-        sig_r, sig_c, lse_pr, lse_nr, lse_pc, lse_nc = rest
-        cdt = _compute_dtype(dist)
-        floor = _LIMITS[cdt].exp_floor
-        # the weights come as g * w: fold the 1/g into the row and column factors
-        g = grad_loss.to(cdt)[:, None] / prm.log_scale
-        a_r, a_c = g * sig_r, g * sig_c
-        grad = torch.empty(dist.shape, dtype=dist.dtype, device=dist.device)
-        step = _block_rows(dist)
-        for i0 in range(0, dist.shape[1], step):
-            rows = slice(i0, i0 + step)
-            blk = _block(dist, pos, neg, sp, sn, rows, prm, weights=True)
-            # d loss / d d_ij = w_ij (a_i softmax_row + a_j softmax_col) on each set; the
-            # weights are zero off the set, so the exp(floor) terms there vanish
-            parts = []
-            for wg, lg, lse_row, lse_col in (
-                (blk.wg_p, blk.l_p, lse_pr, lse_pc),
-                (blk.wg_n, blk.l_n, lse_nr, lse_nc),
-            ):
-                e = _exp_shifted(lg, lse_row[:, rows, None], floor).mul_(a_r[:, rows, None])
-                e_c = _exp_shifted(lg, lse_col[:, None, :], floor).mul_(a_c[:, None, :])
-                parts.append(e.add_(e_c).mul_(wg))
-            grad[:, rows] = parts[0].sub_(parts[1])
-        return (grad, *none5)
-
-
-def _circle_per_sample_autograd(
-    dist: torch.Tensor,
-    pos: torch.Tensor,
-    neg: torch.Tensor,
-    pos_scales: torch.Tensor | None,
-    neg_scales: torch.Tensor | None,
-    prm: _CircleParams,
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """The same per-sample loss in plain differentiable torch ops (for double backward)."""
-    cdt = _compute_dtype(dist)
-    x = dist.to(cdt)
-    sp = None if pos_scales is None else pos_scales.to(cdt)
-    sn = None if neg_scales is None else neg_scales.to(cdt)
-    l_p, l_n = _masked_logits(x, pos, neg, sp, sn, prm)
-    zero = torch.zeros((), dtype=cdt, device=x.device)
-
-    def lse(v: torch.Tensor, has: torch.Tensor, dim: int) -> torch.Tensor:
-        # rows of only -inf would give NaN gradients: make them finite (they do not count)
-        return torch.logsumexp(torch.where(has.unsqueeze(dim), v, zero), dim)
-
-    has_pr, has_nr = pos.any(-1), neg.any(-1)
-    has_pc, has_nc = pos.any(-2), neg.any(-2)
-    valid_r, valid_c = has_pr & has_nr, has_pc & has_nc
-    z_r = torch.where(valid_r, lse(l_p, has_pr, -1) + lse(l_n, has_nr, -1), zero)
-    z_c = torch.where(valid_c, lse(l_p, has_pc, -2) + lse(l_n, has_nc, -2), zero)
-    coef_r, coef_c, counted = _direction_coefficients(valid_r, valid_c, cdt)
-    loss_r = torch.where(valid_r, _softplus(z_r), zero).sum(-1)
-    loss_c = torch.where(valid_c, _softplus(z_c), zero).sum(-1)
-    loss = (coef_r * loss_r + coef_c * loss_c) / prm.log_scale
-    return loss, counted
-
-
-def _shifted_weights(
-    x: torch.Tensor,
-    pos: torch.Tensor,
-    neg: torch.Tensor,
-    pos_scales: torch.Tensor | None,
-    neg_scales: torch.Tensor | None,
-    prm: _CircleParams,
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """The references' stop-gradient weights: the masks enter as a shift of the distance,
-    so a masked entry gets weight 0 unless its distance exceeds the shift."""
-    xd = x.detach()
-    w_p = (xd - _REFERENCE_SHIFT * (~pos).to(xd.dtype) - prm.pos_optimal).clamp_min(0.0)
-    w_n = (prm.neg_optimal - (xd + _REFERENCE_SHIFT * (~neg).to(xd.dtype))).clamp_min(0.0)
-    if pos_scales is not None:
-        w_p = w_p * pos_scales
-    if neg_scales is not None:
-        w_n = w_n * neg_scales
-    return w_p, w_n
-
-
-def _shifted_circle_per_sample(
-    x: torch.Tensor,
-    pos: torch.Tensor,
-    neg: torch.Tensor,
-    w_p: torch.Tensor,
-    w_n: torch.Tensor,
-    prm: _CircleParams,
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """Per-sample loss :math:`(B,)` of ``masking="shifted"`` for given (constant) weights.
-
-    The log-sum-exps run over whole rows and columns, so every zero-weight entry adds
-    :math:`e^0`; only the rows (columns) with a positive and a negative are averaged, and
-    ``F.softplus`` (linear above 20) is the references'. Plain autograd ops: the gradient
-    with respect to ``x`` at fixed weights, and its higher derivatives, are exact.
-    """
-    g = prm.log_scale
-    l_p = g * (x - prm.pos_margin) * w_p
-    l_n = g * (prm.neg_margin - x) * w_n
-    valid_r = pos.any(-1) & neg.any(-1)
-    valid_c = pos.any(-2) & neg.any(-2)
-    zero = torch.zeros((), dtype=x.dtype, device=x.device)
-    z_r = torch.logsumexp(l_p, -1) + torch.logsumexp(l_n, -1)
-    z_c = torch.logsumexp(l_p, -2) + torch.logsumexp(l_n, -2)
-    loss_r = torch.where(valid_r, F.softplus(z_r), zero).sum(-1)
-    loss_c = torch.where(valid_c, F.softplus(z_c), zero).sum(-1)
-    coef_r, coef_c, counted = _direction_coefficients(valid_r, valid_c, x.dtype)
-    return (coef_r * loss_r + coef_c * loss_c) / g, counted
+PosScale = Literal["sqrt", "linear", "none"]
 
 
 def _reduce_samples(
@@ -532,8 +186,8 @@ def circle_loss(
         >>> bool(circle_loss(d, pos, ~pos, masking="shifted") > circle_loss(d, pos, ~pos))
         True
     """
-    _check_choice(reduction, "reduction", _REDUCTIONS)
-    _check_choice(masking, "masking", _MASKINGS)
+    check_choice(reduction, "reduction", Reduction)
+    check_choice(masking, "masking", Masking)
     if not isinstance(dist, torch.Tensor) or dist.dim() not in (2, 3):
         got = tuple(dist.shape) if isinstance(dist, torch.Tensor) else type(dist).__name__
         raise ShapeError(f"dist: expected shape (M, N) or (B, M, N), got {got}")
@@ -542,9 +196,7 @@ def circle_loss(
         raise ValueError(f"log_scale: must be > 0, got {log_scale}")
     shape = tuple(dist.shape)
     for m, name in ((pos_mask, "pos_mask"), (neg_mask, "neg_mask")):
-        check_shape(m, name, shape)
-        if m.dtype != torch.bool:
-            raise ValueError(f"{name}: expected a bool tensor, got dtype {m.dtype}")
+        check_bool_mask(m, name, shape)
         if m.device != dist.device:
             raise ValueError(
                 f"{name}: device {m.device} does not match dist's device {dist.device}"
@@ -560,13 +212,13 @@ def circle_loss(
     batched = dist.dim() == 3
     if dist.numel() == 0:
         # no rows or no columns: nothing counts (keeps the graph, with a zero gradient)
-        per_sample = dist.sum((-1, -2)).to(_compute_dtype(dist)) * 0.0
+        per_sample = dist.sum((-1, -2)).to(compute_dtype(dist)) * 0.0
         return per_sample if reduction == "none" else per_sample.sum()
     if not batched:
         dist, pos_mask, neg_mask = dist[None], pos_mask[None], neg_mask[None]
         pos_scales = None if pos_scales is None else pos_scales[None]
         neg_scales = None if neg_scales is None else neg_scales[None]
-    prm = _CircleParams(
+    prm = CircleParams(
         float(pos_margin),
         float(neg_margin),
         float(pos_optimal),
@@ -574,26 +226,19 @@ def circle_loss(
         float(log_scale),
     )
     if masking == "shifted":
-        cdt = _compute_dtype(dist)
+        cdt = compute_dtype(dist)
         x = dist.to(cdt)
         sp = None if pos_scales is None else pos_scales.detach().to(cdt)
         sn = None if neg_scales is None else neg_scales.detach().to(cdt)
-        w_p, w_n = _shifted_weights(x, pos_mask, neg_mask, sp, sn, prm)
-        loss, counted = _shifted_circle_per_sample(x, pos_mask, neg_mask, w_p, w_n, prm)
+        w_p, w_n = shifted_weights(x, pos_mask, neg_mask, sp, sn, prm)
+        loss, counted = shifted_circle_per_sample(x, pos_mask, neg_mask, w_p, w_n, prm)
         return _reduce_samples(loss, counted, reduction, batched)
-    loss, counted, *_ = _CircleLossFunction.apply(
-        dist,
-        pos_mask,
-        neg_mask,
-        None if pos_scales is None else pos_scales.detach(),
-        None if neg_scales is None else neg_scales.detach(),
-        prm,
-    )
+    loss, counted = circle_per_sample(dist, pos_mask, neg_mask, pos_scales, neg_scales, prm)
     return _reduce_samples(loss, counted, reduction, batched)
 
 
 def _unit_features(x: torch.Tensor) -> torch.Tensor:
-    return F.normalize(x.to(_compute_dtype(x)), dim=-1)
+    return F.normalize(x.to(compute_dtype(x)), dim=-1)
 
 
 def _feature_distance(
@@ -636,9 +281,7 @@ def _check_valid(
 ) -> torch.Tensor | None:
     if valid is None:
         return None
-    check_shape(valid, name, spec if batched else spec[1:], dims)
-    if valid.dtype != torch.bool:
-        raise ValueError(f"{name}: expected a bool tensor, got dtype {valid.dtype}")
+    check_bool_mask(valid, name, spec if batched else spec[1:], dims)
     if valid.device != ref.device:
         raise ValueError(f"{name}: device {valid.device} does not match the features' device")
     return valid if batched else valid[None]
@@ -664,7 +307,7 @@ def coarse_circle_loss(
     valid_3d: torch.Tensor | None = None,
     pos_overlap: float = 0.3,
     neg_overlap: float = 0.2,
-    pos_scale: Literal["sqrt", "linear", "none"] = "sqrt",
+    pos_scale: PosScale = "sqrt",
     pos_margin: float = 0.1,
     neg_margin: float = 1.4,
     pos_optimal: float = 0.1,
@@ -727,8 +370,8 @@ def coarse_circle_loss(
         >>> coarse_circle_loss(f2, f3, o, o).shape
         torch.Size([])
     """
-    _check_choice(pos_scale, "pos_scale", _POS_SCALES)
-    _check_choice(masking, "masking", _MASKINGS)
+    check_choice(pos_scale, "pos_scale", PosScale)
+    check_choice(masking, "masking", Masking)
     feats_2d, feats_3d, batched, dims = _check_features(feats_2d, feats_3d)
     spec = ("B", "M", "N") if batched else ("M", "N")
     for o, name in ((overlap_2d, "overlap_2d"), (overlap_3d, "overlap_3d")):
@@ -751,7 +394,7 @@ def coarse_circle_loss(
             pos, neg = pos & pair_valid, neg & pair_valid
         scales = None
         if pos_scale != "none":
-            lo_pos = torch.where(pos, lo, torch.zeros_like(lo)).to(_compute_dtype(feats_2d))
+            lo_pos = torch.where(pos, lo, torch.zeros_like(lo)).to(compute_dtype(feats_2d))
             scales = lo_pos.clamp_min(0).sqrt() if pos_scale == "sqrt" else lo_pos
     dist = _feature_distance(feats_2d, feats_3d, squared=False, eps=eps)
     loss = circle_loss(
@@ -859,7 +502,7 @@ def fine_circle_loss(
         >>> loss.shape
         torch.Size([])
     """
-    _check_choice(masking, "masking", _MASKINGS)
+    check_choice(masking, "masking", Masking)
     dims: dict[str, int] = {}
     check_shape(feats_2d, "feats_2d", ("B", "M", "C"), dims)
     check_shape(feats_3d, "feats_3d", ("B", "N", "C"), dims)
@@ -871,7 +514,7 @@ def fine_circle_loss(
     check_float(points_3d, "points_3d")
     check_like(pixels, "pixels", points_3d, "points_3d")
     check_like(pixel_depth, "pixel_depth", points_3d, "points_3d")
-    _check_pose_gt(R_gt, t_gt, dims, points_3d)
+    check_pose(R_gt, t_gt, ("R_gt", "t_gt"), dims, points_3d, "points_3d")
     check_intrinsics(K, dims["B"], points_3d, ref_name="points_3d")
     v2 = _check_valid(valid_2d, "valid_2d", ("B", "M"), dims, feats_2d, True)
     v3 = _check_valid(valid_3d, "valid_3d", ("B", "N"), dims, feats_2d, True)
@@ -902,15 +545,6 @@ def fine_circle_loss(
     )
 
 
-def _check_pose_gt(
-    R_gt: torch.Tensor, t_gt: torch.Tensor, dims: dict[str, int], ref: torch.Tensor
-) -> None:
-    check_shape(R_gt, "R_gt", ("B", 3, 3), dims)
-    check_shape(t_gt, "t_gt", ("B", 3), dims)
-    check_like(R_gt, "R_gt", ref, "points_3d")
-    check_like(t_gt, "t_gt", ref, "points_3d")
-
-
 def _correspondence_geometry(
     pixels: torch.Tensor,
     pixel_depth: torch.Tensor,
@@ -932,99 +566,6 @@ def _correspondence_geometry(
     d3 = torch.cdist(img_points, safe_cam, compute_mode=exact)
     d2 = torch.cdist(pixels, uv, compute_mode=exact)
     return d3, d2, has_depth, in_front
-
-
-def offset_loss(
-    points_3d: torch.Tensor,
-    offsets: torch.Tensor,
-    pixels: torch.Tensor,
-    pixel_depth: torch.Tensor,
-    K: torch.Tensor,
-    R_gt: torch.Tensor,
-    t_gt: torch.Tensor,
-    *,
-    mu: float = 0.5,
-    valid: torch.Tensor | None = None,
-    reduction: Reduction = "mean",
-) -> torch.Tensor:
-    r"""Offset loss for Deformable Correspondence Tuning.
-
-    For each correspondence (point :math:`x`, offset :math:`\delta`, pixel
-    :math:`(u, v)` with depth :math:`z`):
-
-    .. math::
-
-        \ell = \big\| R_{gt} (x + \delta) + t_{gt} - z K^{-1} (u, v, 1)^\top \big\|
-        + \mu \|\delta\|,
-
-    the distance (metres) of the moved point from the pixel's back-projection in the
-    camera frame, plus a penalty on the offset length. The default ``mu = 0.5`` is the
-    ratio of the Diff2I2P release's weights (0.2 on the offset norm, 0.4 on the residual).
-    Correspondences whose pixel has no valid depth (:math:`\le 0` or not finite) or that
-    ``valid`` marks False are excluded (they contribute 0 and get a zero gradient). The
-    gradient of a norm at exactly zero is 0 (its subgradient).
-
-    Args:
-        points_3d: :math:`(B, M, 3)` matched points (world/cloud frame).
-        offsets: :math:`(B, M, 3)` predicted offsets :math:`\delta`.
-        pixels: :math:`(B, M, 2)` matched pixels ``(u, v)``.
-        pixel_depth: :math:`(B, M)` ground-truth depth at the pixels.
-        K: :math:`(3, 3)` or :math:`(B, 3, 3)` intrinsics.
-        R_gt: :math:`(B, 3, 3)` ground-truth camera-from-world rotations.
-        t_gt: :math:`(B, 3)` ground-truth translations.
-        mu: weight of :math:`\|\delta\|`.
-        valid: optional bool :math:`(B, M)`: real (not padded) correspondences.
-        reduction: ``"mean"`` (over the counted correspondences of the whole batch; 0 when
-            there are none), ``"sum"`` or ``"none"`` (:math:`(B, M)`, 0 where not counted).
-
-    Returns:
-        A scalar, or :math:`(B, M)` for ``reduction="none"``.
-
-    Raises:
-        ShapeError: shapes that do not agree.
-        ValueError: non-float inputs, dtype/device mismatch, non-bool ``valid``, or an
-            unknown ``reduction``.
-
-    Example:
-        >>> B, M = 2, 10
-        >>> K = torch.tensor([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])
-        >>> R, t = torch.eye(3).expand(B, 3, 3), torch.zeros(B, 3)
-        >>> loss = offset_loss(torch.randn(B, M, 3), torch.zeros(B, M, 3),
-        ...     torch.rand(B, M, 2) * 100, torch.ones(B, M) * 3, K, R, t)
-        >>> loss.shape
-        torch.Size([])
-    """
-    _check_choice(reduction, "reduction", _REDUCTIONS)
-    dims: dict[str, int] = {}
-    check_shape(points_3d, "points_3d", ("B", "M", 3), dims)
-    check_float(points_3d, "points_3d")
-    check_shape(offsets, "offsets", ("B", "M", 3), dims)
-    check_shape(pixels, "pixels", ("B", "M", 2), dims)
-    check_shape(pixel_depth, "pixel_depth", ("B", "M"), dims)
-    for x, n in ((offsets, "offsets"), (pixels, "pixels"), (pixel_depth, "pixel_depth")):
-        check_like(x, n, points_3d, "points_3d")
-    _check_pose_gt(R_gt, t_gt, dims, points_3d)
-    check_intrinsics(K, dims["B"], points_3d, ref_name="points_3d")
-    usable = torch.isfinite(pixel_depth) & (pixel_depth > 0)
-    if valid is not None:
-        check_shape(valid, "valid", ("B", "M"), dims)
-        if valid.dtype != torch.bool:
-            raise ValueError(f"valid: expected a bool tensor, got dtype {valid.dtype}")
-        usable = usable & valid.to(usable.device)
-    # sanitise the excluded entries first: a NaN there would poison the gradient
-    depth = torch.where(usable, pixel_depth, torch.ones_like(pixel_depth))
-    target = backproject_pixels(pixels, depth, K)
-    moved = transform_points(points_3d + offsets, R_gt, t_gt)
-    residual = torch.where(usable[..., None], moved - target, torch.zeros_like(target))
-    safe_offsets = torch.where(usable[..., None], offsets, torch.zeros_like(offsets))
-    per_corr = torch.linalg.vector_norm(residual, dim=-1) + mu * torch.linalg.vector_norm(
-        safe_offsets, dim=-1
-    )
-    if reduction == "none":
-        return per_corr
-    if reduction == "sum":
-        return per_corr.sum()
-    return per_corr.sum() / usable.sum().clamp_min(1).to(per_corr.dtype)
 
 
 class CircleLoss(nn.Module):
@@ -1057,8 +598,8 @@ class CircleLoss(nn.Module):
         masking: Masking = "strict",
     ) -> None:
         super().__init__()
-        _check_choice(reduction, "reduction", _REDUCTIONS)
-        _check_choice(masking, "masking", _MASKINGS)
+        check_choice(reduction, "reduction", Reduction)
+        check_choice(masking, "masking", Masking)
         self.pos_margin, self.neg_margin = pos_margin, neg_margin
         self.pos_optimal, self.neg_optimal = pos_optimal, neg_optimal
         self.log_scale, self.reduction, self.masking = log_scale, reduction, masking
@@ -1109,15 +650,15 @@ class CoarseCircleLoss(nn.Module):
         self,
         pos_overlap: float = 0.3,
         neg_overlap: float = 0.2,
-        pos_scale: Literal["sqrt", "linear", "none"] = "sqrt",
+        pos_scale: PosScale = "sqrt",
         log_scale: float = 40.0,
         reduction: Reduction = "mean",
         masking: Masking = "strict",
     ) -> None:
         super().__init__()
-        _check_choice(pos_scale, "pos_scale", _POS_SCALES)
-        _check_choice(reduction, "reduction", _REDUCTIONS)
-        _check_choice(masking, "masking", _MASKINGS)
+        check_choice(pos_scale, "pos_scale", PosScale)
+        check_choice(reduction, "reduction", Reduction)
+        check_choice(masking, "masking", Masking)
         self.pos_overlap, self.neg_overlap = pos_overlap, neg_overlap
         self.pos_scale, self.log_scale, self.reduction = pos_scale, log_scale, reduction
         self.masking = masking
@@ -1179,8 +720,8 @@ class FineCircleLoss(nn.Module):
         masking: Masking = "strict",
     ) -> None:
         super().__init__()
-        _check_choice(reduction, "reduction", _REDUCTIONS)
-        _check_choice(masking, "masking", _MASKINGS)
+        check_choice(reduction, "reduction", Reduction)
+        check_choice(masking, "masking", Masking)
         self.pos_radius_3d, self.pos_radius_2d = pos_radius_3d, pos_radius_2d
         self.neg_radius_3d, self.neg_radius_2d = neg_radius_3d, neg_radius_2d
         self.squared, self.log_scale, self.reduction = squared, log_scale, reduction
@@ -1219,47 +760,4 @@ class FineCircleLoss(nn.Module):
             log_scale=self.log_scale,
             reduction=self.reduction,
             masking=self.masking,
-        )
-
-
-class OffsetLoss(nn.Module):
-    """Module form of :func:`offset_loss`, holding ``mu`` and ``reduction``.
-
-    Args:
-        mu: see :func:`offset_loss`.
-        reduction: see :func:`offset_loss`.
-
-    Example:
-        >>> OffsetLoss(mu=0.2).mu
-        0.2
-    """
-
-    def __init__(self, mu: float = 0.5, reduction: Reduction = "mean") -> None:
-        super().__init__()
-        _check_choice(reduction, "reduction", _REDUCTIONS)
-        self.mu, self.reduction = mu, reduction
-
-    def forward(
-        self,
-        points_3d: torch.Tensor,
-        offsets: torch.Tensor,
-        pixels: torch.Tensor,
-        pixel_depth: torch.Tensor,
-        K: torch.Tensor,
-        R_gt: torch.Tensor,
-        t_gt: torch.Tensor,
-        valid: torch.Tensor | None = None,
-    ) -> torch.Tensor:
-        """See :func:`offset_loss`."""
-        return offset_loss(
-            points_3d,
-            offsets,
-            pixels,
-            pixel_depth,
-            K,
-            R_gt,
-            t_gt,
-            mu=self.mu,
-            valid=valid,
-            reduction=self.reduction,
         )
