@@ -350,9 +350,11 @@ def test_bad_options_and_shapes_raise_naming_the_argument() -> None:
     ab = sd_alphas_cumprod(torch.float32)
     pred = lambda z, t, c: torch.zeros_like(z)
     z, d = torch.zeros(2, 4, 4, 4), torch.ones(2, 1, 8, 8)
-    with pytest.raises(ValueError, match=r"weighting: expected one of \('sds', 'uniform'"):
+    with pytest.raises(
+        ValueError, match="weighting: expected one of 'sds', 'uniform', 'fantasia3d', got"
+    ):
         dro.ControlSideScoreDistillation(pred, ab, weighting="sjc")
-    with pytest.raises(ValueError, match=r"channel_reduce: expected one of \('sum', 'mean'\)"):
+    with pytest.raises(ValueError, match="channel_reduce: expected one of 'sum', 'mean', got"):
         dro.control_side_score_distillation(z, d, pred, ab, channel_reduce="max")
     with pytest.raises(ValueError, match="t_range"):
         dro.ControlSideScoreDistillation(pred, ab, t_range=(0.9, 0.1))

@@ -21,13 +21,20 @@ model-agnostic and testable with analytic predictors. See ``docs/csd.rst``.
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import NamedTuple
+from typing import Literal, NamedTuple, get_args
 
 import torch
 import torch.nn.functional as F
 from torch.autograd.function import FunctionCtx, once_differentiable
 
-from ._checks import ShapeError, check_float, check_like, check_shape
+from ._checks import (
+    ShapeError,
+    check_choice,
+    check_float,
+    check_image_size,
+    check_like,
+    check_shape,
+)
 
 __all__ = [
     "CSDOutput",
@@ -40,8 +47,10 @@ __all__ = [
 NoisePredictor = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]
 DepthToControl = Callable[[torch.Tensor], torch.Tensor]
 
-WEIGHTINGS = ("sds", "uniform", "fantasia3d")
-CHANNEL_REDUCTIONS = ("sum", "mean")
+Weighting = Literal["sds", "uniform", "fantasia3d"]
+ChannelReduction = Literal["sum", "mean"]
+WEIGHTINGS = get_args(Weighting)
+CHANNEL_REDUCTIONS = get_args(ChannelReduction)
 
 # Stable Diffusion's VAE (and its depth ControlNet's conditioning encoder) downsample by 8:
 # the control image of a 64x64 latent is 512x512.
@@ -156,7 +165,7 @@ def depth_control_image(depth: torch.Tensor, size: tuple[int, int] | None = None
     check_shape(depth, "depth", (None, 1, None, None))
     check_float(depth, "depth")
     if size is not None:
-        size = _check_size(size, "size")
+        size = check_image_size(size, "size")
     valid = torch.isfinite(depth) & (depth > 0)
     inv = torch.where(valid, 1.0 / torch.where(valid, depth, torch.ones_like(depth)), 0.0)
     big = torch.finfo(depth.dtype).max
@@ -176,28 +185,14 @@ def depth_control_image(depth: torch.Tensor, size: tuple[int, int] | None = None
     return control.expand(-1, 3, -1, -1).contiguous()
 
 
-def _check_size(size: object, name: str) -> tuple[int, int]:
-    if (
-        not isinstance(size, tuple | list)
-        or len(size) != 2
-        or not all(isinstance(s, int) and not isinstance(s, bool) and s > 0 for s in size)
-    ):
-        raise ValueError(f"{name}: expected two positive ints (H, W), got {size!r}")
-    return int(size[0]), int(size[1])
-
-
 def _check_options(
     t_range: tuple[float, float],
     weighting: str,
     channel_reduce: str,
     grad_clip: float | None,
 ) -> tuple[float, float]:
-    if weighting not in WEIGHTINGS:
-        raise ValueError(f"weighting: expected one of {WEIGHTINGS}, got {weighting!r}")
-    if channel_reduce not in CHANNEL_REDUCTIONS:
-        raise ValueError(
-            f"channel_reduce: expected one of {CHANNEL_REDUCTIONS}, got {channel_reduce!r}"
-        )
+    check_choice(weighting, "weighting", Weighting)
+    check_choice(channel_reduce, "channel_reduce", ChannelReduction)
     try:
         lo, hi = (float(v) for v in t_range)
     except (TypeError, ValueError):

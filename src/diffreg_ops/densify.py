@@ -43,18 +43,20 @@ values and lose every comparison to nearer points.
 from __future__ import annotations
 
 import math
-from typing import Any, NamedTuple
+from typing import Any, Literal, NamedTuple, get_args
 
 import torch
 from torch import nn
 
 from . import _morphology as mo
-from ._checks import check_float, check_shape
+from ._checks import check_choice, check_float, check_shape
 
 __all__ = ["DepthDensifier", "densify_depth"]
 
-PRESETS = ("ip_basic", "diff2i2p")
-BLURS = ("gaussian", "none")
+Preset = Literal["ip_basic", "diff2i2p"]
+Blur = Literal["gaussian", "none"]
+PRESETS = get_args(Preset)
+BLURS = get_args(Blur)
 _THRESHOLD = 0.1
 _DIFF2I2P_SIGMA = 1.0
 
@@ -74,10 +76,8 @@ def _check_options(
         raise ValueError(f"max_depth: expected a number, got {type(max_depth).__name__}")
     if not math.isfinite(max_depth) or max_depth <= 0:
         raise ValueError(f"max_depth: expected a finite number > 0, got {max_depth}")
-    if preset not in PRESETS:
-        raise ValueError(f"preset: expected one of {PRESETS}, got {preset!r}")
-    if blur not in BLURS:
-        raise ValueError(f"blur: expected one of {BLURS}, got {blur!r}")
+    check_choice(preset, "preset", Preset)
+    check_choice(blur, "blur", Blur)
     if sigma is not None:
         if isinstance(sigma, bool) or not isinstance(sigma, int | float):
             raise ValueError(f"sigma: expected None or a number, got {type(sigma).__name__}")

@@ -40,7 +40,16 @@ from typing import Literal, NamedTuple, TextIO
 
 import torch
 
-from ._checks import ShapeError, check_float, check_intrinsics, check_like, check_shape
+from ._checks import (
+    ShapeError,
+    check_bool_mask,
+    check_choice,
+    check_float,
+    check_intrinsics,
+    check_like,
+    check_pose,
+    check_shape,
+)
 from .camera import backproject_pixels, rotation_angle_between, transform_points
 
 __all__ = [
@@ -57,28 +66,6 @@ __all__ = [
 ]
 
 
-def _check_mask(
-    valid: torch.Tensor, name: str, spec: tuple[str, ...], dims: dict[str, int]
-) -> None:
-    check_shape(valid, name, spec, dims)
-    if valid.dtype != torch.bool:
-        raise ValueError(f"{name}: expected a bool tensor, got dtype {valid.dtype}")
-
-
-def _check_pose(
-    R: torch.Tensor,
-    t: torch.Tensor,
-    names: tuple[str, str],
-    dims: dict[str, int],
-    ref: torch.Tensor,
-    ref_name: str,
-) -> None:
-    check_shape(R, names[0], ("B", 3, 3), dims)
-    check_shape(t, names[1], ("B", 3), dims)
-    check_like(R, names[0], ref, ref_name)
-    check_like(t, names[1], ref, ref_name)
-
-
 def _fraction(hits: torch.Tensor, counted: torch.Tensor, dtype: torch.dtype) -> torch.Tensor:
     n = counted.sum(-1)
     return (hits & counted).sum(-1).to(dtype) / n.clamp_min(1).to(dtype)
@@ -86,13 +73,9 @@ def _fraction(hits: torch.Tensor, counted: torch.Tensor, dtype: torch.dtype) -> 
 
 InvalidDepth = Literal["exclude", "outlier"]
 RotationErrorMethod = Literal["angle", "clipped_trace"]
-_INVALID_DEPTH = ("exclude", "outlier")
-_RRE_METHODS = ("angle", "clipped_trace")
-
-
-def _check_choice(value: str, name: str, choices: tuple[str, ...]) -> None:
-    if value not in choices:
-        raise ValueError(f"{name}: expected one of {', '.join(map(repr, choices))}, got {value!r}")
+RmseKind = Literal["rms", "mean_distance"]
+ErrorsOver = Literal["registered", "all"]
+TableFormat = Literal["text", "markdown"]
 
 
 def inlier_ratio(
@@ -155,7 +138,7 @@ def inlier_ratio(
         >>> inlier_ratio(p, uv, z, K, R, t, invalid_depth="outlier", depth_limit=6.0)
         tensor([0.3333])
     """
-    _check_choice(invalid_depth, "invalid_depth", _INVALID_DEPTH)
+    check_choice(invalid_depth, "invalid_depth", InvalidDepth)
     if depth_limit is not None and not depth_limit > 0:
         raise ValueError(f"depth_limit: must be > 0 or None, got {depth_limit}")
     dims: dict[str, int] = {}
@@ -165,7 +148,7 @@ def inlier_ratio(
     check_shape(pixel_depth, "pixel_depth", ("B", "M"), dims)
     check_like(pixels, "pixels", points_3d, "points_3d")
     check_like(pixel_depth, "pixel_depth", points_3d, "points_3d")
-    _check_pose(R_gt, t_gt, ("R_gt", "t_gt"), dims, points_3d, "points_3d")
+    check_pose(R_gt, t_gt, ("R_gt", "t_gt"), dims, points_3d, "points_3d")
     check_intrinsics(K, dims["B"], points_3d, ref_name="points_3d")
     finite = torch.isfinite(pixel_depth)
     has_depth = finite & (pixel_depth > 0)
@@ -173,7 +156,7 @@ def inlier_ratio(
         has_depth = has_depth & (pixel_depth <= depth_limit)
     counted = has_depth if invalid_depth == "exclude" else torch.ones_like(has_depth)
     if valid is not None:
-        _check_mask(valid, "valid", ("B", "M"), dims)
+        check_bool_mask(valid, "valid", ("B", "M"), dims)
         counted = counted & valid
     # "outlier": depth 0 puts the pixel at the camera centre, as the reference does
     fill = 1.0 if invalid_depth == "exclude" else 0.0
@@ -258,7 +241,7 @@ def patch_inlier_ratio(
     check_float(overlaps, "overlaps")
     counted = torch.ones_like(overlaps, dtype=torch.bool)
     if valid is not None:
-        _check_mask(valid, "valid", ("B", "P"), dims)
+        check_bool_mask(valid, "valid", ("B", "P"), dims)
         counted = valid
     if pair_indices is not None:
         counted = _first_occurrence(pair_indices, counted, dims)
@@ -303,7 +286,7 @@ def registration_rmse(
     t_gt: torch.Tensor,
     *,
     valid: torch.Tensor | None = None,
-    kind: Literal["rms", "mean_distance"] = "rms",
+    kind: RmseKind = "rms",
 ) -> torch.Tensor:
     r"""RMSE between the cloud moved by the estimated and by the ground-truth pose.
 
@@ -338,12 +321,12 @@ def registration_rmse(
         >>> registration_rmse(p, R, t + torch.tensor([[0.0, 0.0, 0.2]]), R, t)
         tensor([0.2000])
     """
-    _check_choice(kind, "kind", ("rms", "mean_distance"))
+    check_choice(kind, "kind", RmseKind)
     dims: dict[str, int] = {}
     check_shape(points, "points", ("B", "N", 3), dims)
     check_float(points, "points")
-    _check_pose(R_est, t_est, ("R_est", "t_est"), dims, points, "points")
-    _check_pose(R_gt, t_gt, ("R_gt", "t_gt"), dims, points, "points")
+    check_pose(R_est, t_est, ("R_est", "t_est"), dims, points, "points")
+    check_pose(R_gt, t_gt, ("R_gt", "t_gt"), dims, points, "points")
     diff = transform_points(points, R_gt, t_gt) - transform_points(points, R_est, t_est)
     per_point = diff.square().sum(-1)
     if kind == "mean_distance":
@@ -351,7 +334,7 @@ def registration_rmse(
     if valid is None:
         mean = per_point.mean(-1)
     else:
-        _check_mask(valid, "valid", ("B", "N"), dims)
+        check_bool_mask(valid, "valid", ("B", "N"), dims)
         total = torch.where(valid, per_point, torch.zeros_like(per_point)).sum(-1)
         mean = total / valid.sum(-1).to(per_point.dtype)  # 0/0 = NaN where no point counts
     return mean.sqrt() if kind == "rms" else mean
@@ -412,7 +395,7 @@ def relative_rotation_error(
         >>> round(relative_rotation_error(R, torch.eye(3)[None], method="clipped_trace").item(), 4)
         10.0
     """
-    _check_choice(method, "method", _RRE_METHODS)
+    check_choice(method, "method", RotationErrorMethod)
     angle = rotation_angle_between(R_est, R_gt)  # also checks the inputs
     if method == "angle":
         return angle
@@ -453,7 +436,6 @@ def relative_translation_error(t_est: torch.Tensor, t_gt: torch.Tensor) -> torch
 
 
 ProtocolName = Literal["diffreg", "2d3dmatr"]
-_PROTOCOLS = ("diffreg", "2d3dmatr")
 
 
 class EvaluationProtocol(NamedTuple):
@@ -511,7 +493,7 @@ class EvaluationProtocol(NamedTuple):
             >>> EvaluationProtocol.named("2d3dmatr").depth_limit
             6.0
         """
-        _check_choice(name, "protocol", _PROTOCOLS)
+        check_choice(name, "protocol", ProtocolName)
         if depth_limit is not None and not depth_limit > 0:
             raise ValueError(f"depth_limit: must be > 0 or None, got {depth_limit}")
         if name == "2d3dmatr":
@@ -608,21 +590,16 @@ class RegistrationEvaluator:
         RRE/RTE: nan: no pair registered in fire; eval.py's mean over scenes is then nan too
     """
 
-    _ERRORS_OVER = ("registered", "all")
-
     def __init__(
         self,
         *,
         fmr_threshold: float = 0.1,
         rmse_threshold: float = 0.1,
-        errors_over: Literal["registered", "all"] = "registered",
+        errors_over: ErrorsOver = "registered",
         protocol: ProtocolName | EvaluationProtocol = "diffreg",
         depth_limit: float | None = None,
     ) -> None:
-        if errors_over not in self._ERRORS_OVER:
-            raise ValueError(
-                f"errors_over: expected one of 'registered', 'all', got {errors_over!r}"
-            )
+        check_choice(errors_over, "errors_over", ErrorsOver)
         if isinstance(protocol, EvaluationProtocol):
             if depth_limit is not None:
                 raise ValueError("depth_limit: give it to EvaluationProtocol.named, not here")
@@ -746,7 +723,7 @@ class RegistrationEvaluator:
         no pair with finite errors)."""
         return [n for n, m in self.per_scene().items() if math.isnan(m.rre) or math.isnan(m.rte)]
 
-    def table(self, *, fmt: Literal["text", "markdown"] = "text") -> str:
+    def table(self, *, fmt: TableFormat = "text") -> str:
         """The results as a table: metrics as rows; the scenes, then the mean, as columns.
 
         Fractions are printed in percent with one decimal, RRE in degrees with two and
@@ -761,8 +738,7 @@ class RegistrationEvaluator:
         Raises:
             ValueError: an unknown ``fmt``, or no pair has been added.
         """
-        if fmt not in ("text", "markdown"):
-            raise ValueError(f"fmt: expected one of 'text', 'markdown', got {fmt!r}")
+        check_choice(fmt, "fmt", TableFormat)
         columns = {**self.per_scene(), "Mean": self.summary()}
         nan_shown = self.protocol.scenes_without_errors == "nan"
         specs = [
@@ -810,9 +786,7 @@ class RegistrationEvaluator:
             return [f"RRE/RTE: nan: {why} in {names}; eval.py's mean over scenes is then nan too"]
         return [f"RRE/RTE: {why} in {names}; the mean is over the other scenes"]
 
-    def print_table(
-        self, *, fmt: Literal["text", "markdown"] = "text", file: TextIO | None = None
-    ) -> None:
+    def print_table(self, *, fmt: TableFormat = "text", file: TextIO | None = None) -> None:
         """Print :meth:`table` (to ``file``, default standard output)."""
         print(self.table(fmt=fmt), file=sys.stdout if file is None else file)
 

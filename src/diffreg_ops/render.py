@@ -41,30 +41,27 @@ from __future__ import annotations
 import math
 import sys
 from collections.abc import Mapping, Sequence
-from typing import Any
+from typing import Any, Literal, get_args
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ._checks import check_float, check_intrinsics, check_like, check_shape
+from ._checks import (
+    check_choice,
+    check_float,
+    check_image_size,
+    check_intrinsics,
+    check_like,
+    check_shape,
+)
 from .densify import DepthDensifier, densify_depth
 
 __all__ = ["DepthRenderer", "project_depth", "render_depth"]
 
-GRADIENTS = ("warp", "z")
+Gradient = Literal["warp", "z"]
+GRADIENTS = get_args(Gradient)
 _I64_MAX = 2**63 - 1
-
-
-def _check_image_size(image_size: object) -> tuple[int, int]:
-    if (
-        not isinstance(image_size, Sequence)
-        or len(image_size) != 2
-        or not all(isinstance(s, int) and not isinstance(s, bool) for s in image_size)
-        or min(image_size) < 1
-    ):
-        raise ValueError(f"image_size: expected (H, W) with two positive ints, got {image_size!r}")
-    return int(image_size[0]), int(image_size[1])
 
 
 def _check_range(near: float, far: float | None) -> None:
@@ -137,7 +134,7 @@ def project_depth(
         torch.Size([2, 1, 24, 32])
     """
     Kb = _check_inputs(points, R, t, K)
-    H, W = _check_image_size(image_size)
+    H, W = check_image_size(image_size, "image_size")
     _check_range(near, far)
     B, N = points.shape[:2]
     if B * N >= 2**32 - 1:
@@ -389,8 +386,7 @@ def render_depth(
         >>> depth.shape, t.grad.shape
         (torch.Size([1, 1, 24, 32]), torch.Size([1, 3]))
     """
-    if gradient not in GRADIENTS:
-        raise ValueError(f"gradient: expected one of {GRADIENTS}, got {gradient!r}")
+    check_choice(gradient, "gradient", Gradient)
     opts = _densify_options(densify)
     Kb = _check_inputs(points, R, t, K)
     if gradient == "z":
@@ -439,9 +435,8 @@ class DepthRenderer(nn.Module):
         far: float | None = None,
     ) -> None:
         super().__init__()
-        self.image_size = _check_image_size(image_size)
-        if gradient not in GRADIENTS:
-            raise ValueError(f"gradient: expected one of {GRADIENTS}, got {gradient!r}")
+        self.image_size = check_image_size(image_size, "image_size")
+        check_choice(gradient, "gradient", Gradient)
         _check_range(near, far)
         self.densifier = (
             densify

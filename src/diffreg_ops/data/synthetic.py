@@ -34,12 +34,12 @@ import itertools
 import math
 from collections.abc import Iterator
 from functools import cache, lru_cache
-from typing import Any, NamedTuple
+from typing import Any, Literal, NamedTuple, get_args
 
 import numpy as np
 import torch
 
-from .._checks import check_float, check_shape
+from .._checks import check_bool_mask, check_choice, check_float, check_image_size, check_shape
 from ..camera import backproject_pixels, pixel_rays, project_points, transform_points
 from ._io import depth_to_tensor, image_to_tensor
 from .sample import Sample
@@ -63,11 +63,12 @@ __all__ = [
     "voxel_downsample",
 ]
 
-RAYCAST_BACKENDS = ("auto", "embree", "triangle")
+RaycastBackend = Literal["auto", "embree", "triangle"]
+RAYCAST_BACKENDS = get_args(RaycastBackend)
 """Valid ``backend`` options: ``"embree"`` (embreex), ``"triangle"`` (trimesh's own
 intersector, needs rtree), ``"auto"`` (embree when installed, else triangle)."""
 
-_CLOUD_FRAMES = ("camera", "world")
+CloudFrame = Literal["camera", "world"]
 
 # Material kinds of the procedural textures.
 _CHECKER, _STRIPES, _NOISE = 0, 1, 2
@@ -195,8 +196,7 @@ def raycast_backend(backend: str = "auto") -> str:
         >>> raycast_backend("auto") in ("embree", "triangle")
         True
     """
-    if backend not in RAYCAST_BACKENDS:
-        raise ValueError(f"backend: expected one of {RAYCAST_BACKENDS}, got {backend!r}")
+    check_choice(backend, "backend", RaycastBackend)
     if backend == "auto":
         backend = "embree" if _has_module("embreex") else "triangle"
     if backend == "embree" and not _has_module("embreex"):
@@ -645,7 +645,7 @@ def default_intrinsics(height: int, width: int, dtype: torch.dtype = torch.float
         >>> default_intrinsics(480, 640)[0].tolist()
         [585.0, 0.0, 319.5]
     """
-    _check_size(height, width)
+    check_image_size((height, width), "(height, width)", min_size=2)
     return torch.tensor(
         [
             [585.0 * width / 640.0, 0.0, (width - 1) / 2.0],
@@ -654,12 +654,6 @@ def default_intrinsics(height: int, width: int, dtype: torch.dtype = torch.float
         ],
         dtype=dtype,
     )
-
-
-def _check_size(height: object, width: object) -> None:
-    for name, v in (("height", height), ("width", width)):
-        if isinstance(v, bool) or not isinstance(v, int | np.integer) or int(v) < 2:
-            raise ValueError(f"{name}: expected an int >= 2, got {v!r}")
 
 
 def _check_noise(noise: SensorNoise | None) -> SensorNoise:
@@ -793,7 +787,7 @@ def render_rgbd(
         >>> frame.image.shape, frame.depth.shape
         (torch.Size([3, 30, 40]), torch.Size([1, 30, 40]))
     """
-    _check_size(height, width)
+    check_image_size((height, width), "(height, width)", min_size=2)
     noise = _check_noise(noise)
     raycast_backend(backend)
     K64, R64, t64 = _as_f64(K, "K", (3, 3)), _as_f64(R, "R", (3, 3)), _as_f64(t, "t", (3,))
@@ -1151,9 +1145,7 @@ def image_cloud_overlap(
     if points_mask is None:
         mask = torch.ones_like(vis)
     else:
-        check_shape(points_mask, "points_mask", tuple(vis.shape))
-        if points_mask.dtype != torch.bool:
-            raise ValueError(f"points_mask: expected a bool tensor, got {points_mask.dtype}")
+        check_bool_mask(points_mask, "points_mask", tuple(vis.shape))
         mask = points_mask
     count = mask.sum(1)
     seen = (vis & mask).sum(1)
@@ -1182,8 +1174,7 @@ def _check_pair_options(
         raise ValueError(f"min_overlap: expected a fraction in [0, 1], got {min_overlap}")
     if not voxel_size > 0:
         raise ValueError(f"voxel_size: expected a positive size, got {voxel_size}")
-    if cloud_frame not in _CLOUD_FRAMES:
-        raise ValueError(f"cloud_frame: expected one of {_CLOUD_FRAMES}, got {cloud_frame!r}")
+    check_choice(cloud_frame, "cloud_frame", CloudFrame)
 
 
 def iter_pairs(
@@ -1239,7 +1230,7 @@ def iter_pairs(
         >>> next(gen).depth.shape
         torch.Size([1, 30, 40])
     """
-    _check_size(height, width)
+    check_image_size((height, width), "(height, width)", min_size=2)
     _check_pair_options(num_pairs, cloud_frames, max_gap, min_overlap, voxel_size, cloud_frame)
     if isinstance(max_tries, bool) or not isinstance(max_tries, int) or max_tries < 1:
         raise ValueError(f"max_tries: expected an int >= 1, got {max_tries!r}")
