@@ -16,17 +16,27 @@ then hands the freed heap top back to the OS after the forward and page-faults i
 in the backward (~700 faults, ~2.8 MB, per call). jemalloc (``LD_PRELOAD``, as PyTorch's CPU
 performance guide recommends) has no such effect in either mode.
 
+``--against SRC`` times the same ``bpnp`` forward+backward of another source tree instead
+of the OpenCV loop (an A/B of a change: ``git archive REV src | tar -x -C /tmp/old``, then
+``--against /tmp/old/src``), in the same alternation, first checking that both trees give
+the same gradients, and flipping the order of the two sides every round; the ratio printed is
+then this tree's time over that tree's.
+
     python benchmarks/pnp_ratio.py [--B 16] [--N 1000] [--rounds 150] [--seed 0]
-                                   [--process pipeline|bare]
+                                   [--process pipeline|bare] [--against SRC]
 """
 
 from __future__ import annotations
 
 import argparse
 import contextlib
+import importlib.util
 import io
 import resource
+import sys
 import time
+from pathlib import Path
+from types import ModuleType
 
 import cv2
 import numpy as np
@@ -40,6 +50,20 @@ def _faults() -> int:
     return resource.getrusage(resource.RUSAGE_SELF).ru_minflt
 
 
+def _load_tree(src: str) -> ModuleType:
+    """The ``diffreg_ops`` package of another source tree, imported as ``diffreg_ops_ab``."""
+    root = Path(src) / "diffreg_ops"
+    spec = importlib.util.spec_from_file_location(
+        "diffreg_ops_ab", root / "__init__.py", submodule_search_locations=[str(root)]
+    )
+    if spec is None or spec.loader is None:
+        raise SystemExit(f"--against: no diffreg_ops package under {src}")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules["diffreg_ops_ab"] = module
+    spec.loader.exec_module(module)
+    return module
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--B", type=int, default=16)
@@ -48,7 +72,9 @@ def main() -> None:
     p.add_argument("--calls", type=int, default=3)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--process", choices=("pipeline", "bare"), default="pipeline")
+    p.add_argument("--against", default=None, help="another source tree's src/ to A/B")
     a = p.parse_args()
+    other = None if a.against is None else _load_tree(a.against)
     torch.set_num_threads(1)
     cv2.setNumThreads(1)
     if a.process == "pipeline":
@@ -58,13 +84,25 @@ def main() -> None:
             run_demo(out=None)
     x, uv, K, _, _ = make_problem(a.B, a.N, torch.float64, seed=a.seed)
 
-    def ours() -> None:
+    def fwd_bwd(bpnp: object) -> tuple[torch.Tensor | None, torch.Tensor | None]:
         xr, ur = x.clone().requires_grad_(), uv.clone().requires_grad_()
-        sol = dro.bpnp(xr, ur, K)
+        sol = bpnp(xr, ur, K)  # type: ignore[operator]
         (sol.R.sum() + sol.t.sum()).backward()
+        return xr.grad, ur.grad
+
+    def ours() -> None:
+        fwd_bwd(dro.bpnp)
 
     def opencv() -> None:
-        opencv_loop(x, uv, K)
+        if other is None:
+            opencv_loop(x, uv, K)
+        else:
+            fwd_bwd(other.bpnp)
+
+    if other is not None:
+        for g_this, g_other in zip(fwd_bwd(dro.bpnp), fwd_bwd(other.bpnp), strict=True):
+            if g_this is None or g_other is None or not torch.equal(g_this, g_other):
+                raise SystemExit("--against: the two trees' gradients differ")
 
     def clock(fn: object) -> tuple[float, float]:
         f0, t0 = _faults(), time.process_time()
@@ -75,15 +113,22 @@ def main() -> None:
     for fn in (ours, opencv, ours, opencv):  # warm-up
         fn()
     t_ours, t_cv, f_ours, f_cv = [], [], [], []
-    for _ in range(a.rounds):
-        t, f = clock(ours)
-        t_ours.append(t)
-        f_ours.append(f)
-        t, f = clock(opencv)
-        t_cv.append(t)
-        f_cv.append(f)
+    for k in range(a.rounds):
+        # (an A/B flips the order every round: the second side of a round runs warmer)
+        sides = ((ours, t_ours, f_ours), (opencv, t_cv, f_cv))
+        for fn, times, faults in sides[::-1] if other is not None and k % 2 else sides:
+            t, f = clock(fn)
+            times.append(t)
+            faults.append(f)
     r = np.array(t_ours) / np.array(t_cv)
     q25, q50, q75 = np.percentile(r, [25, 50, 75])
+    if other is not None:
+        print(
+            f"B={a.B} N={a.N} float64, seed {a.seed}, {a.process} process: bpnp fwd+bwd "
+            f"{np.median(t_ours):.2f} ms here, {np.median(t_cv):.2f} ms in {a.against}; "
+            f"per-round ratio (here / there) median {q50:.3f} (quartiles {q25:.3f}-{q75:.3f})"
+        )
+        return
     print(
         f"B={a.B} N={a.N} float64, seed {a.seed}, {a.process} process: bpnp fwd+bwd "
         f"{np.median(t_ours):.2f} ms ({np.median(f_ours):.0f} page faults/call), OpenCV loop "
