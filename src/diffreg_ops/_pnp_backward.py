@@ -46,6 +46,8 @@ __all__ = [
 
 
 class Geometry(NamedTuple):
+    """Per-point quantities at a pose, shared by the second-order terms and the VJP."""
+
     # points are laid out last, (B, k, N), so elementwise work vectorises along N; the
     # rows come as views too (every indexing op costs a dispatch)
     inv_z: torch.Tensor  # (B, N), 1/|Z| (clamped; the callers check cheirality)
@@ -69,7 +71,18 @@ class Geometry(NamedTuple):
 def geometry(
     x: torch.Tensor, uv_obs: torch.Tensor, K: torch.Tensor, R: torch.Tensor, t: torch.Tensor
 ) -> Geometry:
-    """x (B, 3, N), uv_obs (B, 2, N)."""
+    """The :class:`Geometry` of the points at the pose ``(R, t)``.
+
+    Args:
+        x: :math:`(B, 3, N)` world points, points last.
+        uv_obs: :math:`(B, 2, N)` observed pixels.
+        K: :math:`(B, 3, 3)` intrinsics.
+        R: :math:`(B, 3, 3)` rotations.
+        t: :math:`(B, 3)` translations.
+
+    Returns:
+        The geometry, with ``front`` (which points have ``Z > 0``) set.
+    """
     B, _, N = x.shape
     X = torch.baddbmm(t[:, :, None], R, x)
     # (bool-mask ops are several times slower than arithmetic on CPU, so none here: points
