@@ -94,6 +94,8 @@ def test_bad_input() -> None:
         dro.pnp_ransac(x, uv, K, confidence=1.0)
     with pytest.raises(dro.ShapeError, match="points_2d"):
         dro.pnp_ransac(x, uv[:, :10], K)
+    with pytest.raises(ValueError, match="hessian: expected one of 'exact', 'gauss_newton'"):
+        dro.pnp_ransac(x, uv, K, hessian="newton")
 
 
 def test_invalid_sample_is_flagged_and_isolated() -> None:

@@ -18,9 +18,9 @@ from typing import NamedTuple
 
 import torch
 
-from ._checks import check_correspondences
+from ._checks import check_choice, check_correspondences
 from ._pnp_init import initial_pose
-from .pnp import bpnp
+from .pnp import Hessian, bpnp
 
 __all__ = ["RansacSolution", "pnp_ransac"]
 
@@ -134,6 +134,7 @@ def pnp_ransac(
         >>> sol.inliers.shape, sol.num_inliers.tolist()
         (torch.Size([2, 50]), [40, 40])
     """
+    check_choice(hessian, "hessian", Hessian)  # (before the hypotheses, not at the refinement)
     if sample_size < 4:
         raise ValueError(f"sample_size: must be >= 4, got {sample_size}")
     dims, Kb = check_correspondences(
