@@ -13,7 +13,7 @@ from hypothesis import strategies as st
 import diffreg_ops as dro
 from diffreg_ops import _pnp_backward as backward
 from diffreg_ops import _pnp_solver as solver
-from diffreg_ops._pnp_init import _horn_rotation, initial_pose, is_finite, nearest_rotation
+from diffreg_ops._pnp_init import horn_rotation, initial_pose, is_finite, nearest_rotation
 
 from .helpers import gradcheck
 
@@ -153,7 +153,7 @@ def test_horn_rotation_handles_negative_determinants() -> None:
     g = torch.Generator().manual_seed(6)
     M = torch.randn(64, 3, 3, dtype=F64, generator=g)
     M = M * -torch.linalg.det(M).sign()[:, None, None]  # det < 0
-    R = _horn_rotation(M)
+    R = horn_rotation(M)
     torch.testing.assert_close(R, _procrustes_rotation(M), rtol=0, atol=1e-10)
     assert torch.linalg.det(R).sub(1).abs().max() < 1e-12
 

@@ -1,4 +1,4 @@
-"""Batched closed-form PnP initialisation (private; used by :mod:`diffreg_ops.pnp`).
+"""Batched closed-form PnP initialisation (private; used by the PnP solver and RANSAC).
 
 Two linear estimators are computed for every sample, and the one with the lower
 reprojection cost (fewest points behind the camera first) is kept:
@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import torch
 
-__all__ = ["initial_pose", "is_finite", "nearest_rotation", "reprojection_cost"]
+__all__ = ["horn_rotation", "initial_pose", "is_finite", "nearest_rotation", "reprojection_cost"]
 
 
 def is_finite(a: torch.Tensor) -> torch.Tensor:
@@ -37,10 +37,10 @@ def nearest_rotation(M: torch.Tensor, iters: int = 8) -> torch.Tensor:
     ``M = [a b c]``): a few elementwise ops on (B, 3, 3), several times faster than a
     batched SVD for the thousands of tiny matrices RANSAC makes. Converges quadratically;
     8 iterations reach round-off for any condition number below ~1e6. Small batches use
-    one batched 4x4 ``eigh`` instead (fewer kernel launches, see :func:`_horn_rotation`).
+    one batched 4x4 ``eigh`` instead (fewer kernel launches, see :func:`horn_rotation`).
     """
     if M.shape[0] <= 256:
-        return _horn_rotation(M)
+        return horn_rotation(M)
     for _ in range(iters):
         a, b, c = M[..., 0], M[..., 1], M[..., 2]
         cof = torch.stack(
@@ -79,7 +79,7 @@ def _quaternion_basis() -> torch.Tensor:
 _QUATERNION = _quaternion_basis()
 
 
-def _horn_rotation(M: torch.Tensor) -> torch.Tensor:
+def horn_rotation(M: torch.Tensor) -> torch.Tensor:
     """The rotation maximising ``tr(R^T M)`` for (B, 3, 3) ``M`` (any sign of ``det M``):
     the quaternion of the largest eigenvalue of the symmetric 4x4 ``N`` with
     ``tr(R(q)^T M) = q^T N q`` (Horn, 1987). For ``det M > 0`` this is the polar factor."""
