@@ -19,16 +19,17 @@ never touched.
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, fields
-from typing import Any, NamedTuple
+from typing import Any, Literal, NamedTuple
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
+from .._checks import check_choice
 from ..csd import ControlSideScoreDistillation
 from ..dct import DeformableCorrespondenceTuning
 from ..losses import coarse_circle_loss, fine_circle_loss, offset_loss
-from ..pnp import bpnp
+from ..pnp import Hessian, bpnp
 from ..ransac import pnp_ransac
 from ..render import render_depth
 from .attention import CoarseAttention
@@ -48,9 +49,8 @@ from .prior import StandInDepthPrior
 
 __all__ = ["ModelConfig", "ModelOutput", "ReferenceModel", "Registration"]
 
-_HESSIANS = ("exact", "gauss_newton")
-_IMAGE_INPUTS = ("rgb", "rgbd")
-_EMBEDDINGS = ("distance", "offset")
+ImageInput = Literal["rgb", "rgbd"]
+GeometricEmbedding = Literal["distance", "offset"]
 
 
 @dataclass
@@ -147,17 +147,9 @@ class ModelConfig:
     csd_grad_clip: float = 0.1
 
     def __post_init__(self) -> None:
-        if self.image_input not in _IMAGE_INPUTS:
-            raise ValueError(
-                f"image_input: expected one of {_IMAGE_INPUTS}, got {self.image_input!r}"
-            )
-        if self.geometric_embedding not in _EMBEDDINGS:
-            raise ValueError(
-                f"geometric_embedding: expected one of {_EMBEDDINGS}, "
-                f"got {self.geometric_embedding!r}"
-            )
-        if self.hessian not in _HESSIANS:
-            raise ValueError(f"hessian: expected one of {_HESSIANS}, got {self.hessian!r}")
+        check_choice(self.image_input, "image_input", ImageInput)
+        check_choice(self.geometric_embedding, "geometric_embedding", GeometricEmbedding)
+        check_choice(self.hessian, "hessian", Hessian)
         if not self.coarse_prior_sigma >= 0:
             raise ValueError(f"coarse_prior_sigma: expected >= 0, got {self.coarse_prior_sigma!r}")
         self.csd_t_range = (float(self.csd_t_range[0]), float(self.csd_t_range[1]))

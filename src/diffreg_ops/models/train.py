@@ -36,6 +36,7 @@ if sys.version_info >= (3, 11):
 else:  # pragma: no cover
     import tomli as tomllib
 
+from .._checks import check_choice
 from ..data import MatrDataset, Sample, SyntheticPairs, SyntheticStream
 from ..metrics import (
     RegistrationEvaluator,
@@ -64,7 +65,7 @@ __all__ = [
     "train",
 ]
 
-_KINDS = ("synthetic", "stream", "matr")
+DataKind = Literal["synthetic", "stream", "matr"]
 
 
 def _from_dict(cls: Any, values: dict[str, Any], table: str) -> Any:
@@ -125,8 +126,7 @@ class DataConfig:
     shuffle_buffer: int = 16
 
     def __post_init__(self) -> None:
-        if self.kind not in _KINDS:
-            raise ValueError(f"[data] kind: expected one of {_KINDS}, got {self.kind!r}")
+        check_choice(self.kind, "[data] kind", DataKind)
         if self.kind == "matr" and not self.root:
             raise ValueError("[data] root: required for kind = 'matr'")
         if self.kind in ("synthetic", "stream") and self.seed == self.test_seed:
