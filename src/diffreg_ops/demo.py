@@ -5,9 +5,9 @@ scenes held out from training), registers them with the reference model's shippe
 checkpoint (:func:`~diffreg_ops.models.load_pretrained`: coarse-to-fine matching, DCT
 offsets, :func:`~diffreg_ops.pnp_ransac` with :func:`~diffreg_ops.bpnp` refinement), prints
 IR / FMR / RR / RRE / RTE and the time, and writes a picture like the paper's qualitative
-figure: the image and the cloud side by side with the correspondences (green within 5 cm
-under the ground truth, red otherwise), and the cloud projected under the predicted pose
-over the image.
+figure: the image and the cloud side by side with the correspondences the pose was fitted
+to (the RANSAC inliers; green within 5 cm under the ground truth, red otherwise), and the
+cloud projected under the predicted pose over the image.
 """
 
 from __future__ import annotations
@@ -130,7 +130,9 @@ def run_demo(
 
     Returns:
         ``ir``, ``fmr``, ``rr``, ``rre_deg``, ``rte_m`` (means over the pairs; RRE / RTE over
-        the registered ones, NaN if none), ``converged`` (fraction), ``seconds``.
+        the registered ones, NaN if none), ``converged`` (fraction), ``seconds``; with
+        ``out``, also ``inliers_correct``: the share of the first pair's RANSAC inliers
+        (the correspondences drawn in the figure) within 5 cm.
 
     Raises:
         ValueError: bad sizes.
@@ -184,15 +186,17 @@ def run_demo(
         cam = transform_points(reg.points_3d[:1], b.R[:1], b.t[:1])
         target = backproject_pixels(reg.pixels[:1], pix_depth[:1], b.K[0])
         correct = ((cam - target).norm(dim=-1) < 0.05) & (pix_depth[:1] > 0)
+        used = reg.inliers[0]  # the correspondences the pose was fitted to
+        res["inliers_correct"] = float(correct[0][used].double().mean()) if used.any() else nan
         fig = qualitative_figure(
             b.image[0],
             b.points[0],
             b.K[0],
             reg.R[0],
             reg.t[0],
-            reg.points_3d[0],
-            reg.pixels[0],
-            correct[0],
+            reg.points_3d[0][used],
+            reg.pixels[0][used],
+            correct[0][used],
         )
         Path(out).parent.mkdir(parents=True, exist_ok=True)
         Image.fromarray(fig).save(out)
@@ -216,6 +220,9 @@ def run_demo(
             f"RTE {100 * float(rte[i]):.1f} cm, IR {100 * float(ir[i]):.1f} %"
         )
     if out is not None:
-        print(f"  figure: {out}")
+        print(
+            f"  figure: {out} (pair 0: its {int(reg.inliers[0].sum())} RANSAC inliers, "
+            f"{100 * res['inliers_correct']:.0f} % of them within 5 cm: green)"
+        )
     print(f"  time: {res['seconds']:.2f} s (data {t_data:.2f} s, registration {t_reg:.2f} s)")
     return res

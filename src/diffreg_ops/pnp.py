@@ -206,9 +206,7 @@ class BPnP(nn.Module):
         torch.Size([1, 3])
     """
 
-    def __init__(
-        self, max_iters: int = 50, polish_iters: int = 4, hessian: str = "exact"
-    ) -> None:
+    def __init__(self, max_iters: int = 50, polish_iters: int = 4, hessian: str = "exact") -> None:
         super().__init__()
         check_choice(hessian, "hessian", Hessian)
         self.max_iters = max_iters

@@ -89,9 +89,10 @@ class ModelConfig:
             the identity pose unless :meth:`ReferenceModel.register` gets ``pose_prior``;
             0: no prior.
         hessian: ``"exact"`` or ``"gauss_newton"``, the BPnP backward.
-        ransac_threshold: pixels.
+        ransac_threshold: pixels, RANSAC's inlier threshold at inference.
         ransac_hypotheses: RANSAC hypotheses at inference.
         train_hypotheses: RANSAC hypotheses of the training pose (the CSD path).
+        train_threshold: pixels, RANSAC's inlier threshold of the training pose.
         pos_radius_3d: metres, fine circle loss.
         neg_radius_3d: metres.
         pos_radius_2d: pixels.
@@ -132,6 +133,7 @@ class ModelConfig:
     ransac_threshold: float = 3.0
     ransac_hypotheses: int = 512
     train_hypotheses: int = 128
+    train_threshold: float = 3.0
     pos_radius_3d: float = 0.05
     neg_radius_3d: float = 0.1
     pos_radius_2d: float = 2.5
@@ -513,7 +515,7 @@ class ReferenceModel(nn.Module):
                 x.detach(),
                 corr.pixels.expand(b, -1, -1),
                 K,
-                threshold=cfg.ransac_threshold,
+                threshold=cfg.train_threshold,
                 num_hypotheses=cfg.train_hypotheses,
                 refine_rounds=1,
                 generator=generator,
