@@ -115,3 +115,25 @@ def test_invalid_sample_is_flagged_and_isolated() -> None:
         for b in (0, 2):
             assert torch.equal(sol.inliers[b], ref.inliers[b])
             torch.testing.assert_close(sol.R[b], ref.R[b], atol=1e-9, rtol=0)
+
+
+def test_pose_init_skips_the_hypotheses_and_refines_from_that_pose() -> None:
+    x, uv, K, R, t, out = with_outliers(0.4, B=3, N=120, seed=6)
+    # a rough pose: 0.3 degree and 1 cm off the truth (a few pixels)
+    dR = dro.axis_angle_to_matrix(torch.tensor([[0.0, 0.005, 0.0]], dtype=F64))
+    rough = (dR @ R, t + torch.tensor([0.01, 0.0, 0.0], dtype=F64))
+    g = torch.Generator().manual_seed(0)
+    state = g.get_state()
+    sol = dro.pnp_ransac(x, uv, K, threshold=8.0, pose_init=rough, generator=g)
+    assert torch.equal(g.get_state(), state)  # nothing drawn
+    assert float(dro.rotation_angle_between(sol.R, R).max()) < 0.3
+    assert not bool((sol.inliers & out).any())  # the outliers (junk pixels) stay out
+    assert bool(sol.converged.all())
+    # from a far pose, nothing reprojects within the threshold: no inliers, not converged
+    far = (R, t + torch.tensor([0.0, 0.0, 50.0], dtype=F64))
+    bad = dro.pnp_ransac(x, uv, K, threshold=2.0, pose_init=far, refine_rounds=1)
+    assert int(bad.num_inliers.max()) < 4 and not bool(bad.converged.any())
+    with pytest.raises(dro.ShapeError, match="pose_init"):
+        dro.pnp_ransac(x, uv, K, pose_init=(R[:1], t[:1]))
+    with pytest.raises(ValueError, match="pose_init"):
+        dro.pnp_ransac(x, uv, K, pose_init=(R.float(), t.float()))

@@ -18,7 +18,7 @@ from typing import NamedTuple
 
 import torch
 
-from ._checks import check_choice, check_correspondences
+from ._checks import check_choice, check_correspondences, check_pose
 from ._pnp_init import initial_pose
 from .pnp import Hessian, bpnp
 
@@ -94,6 +94,7 @@ def pnp_ransac(
     round_size: int = 64,
     generator: torch.Generator | None = None,
     chunk_elements: int = 1 << 22,
+    pose_init: tuple[torch.Tensor, torch.Tensor] | None = None,
 ) -> RansacSolution:
     """Batched PnP-RANSAC with a differentiable final refinement.
 
@@ -116,6 +117,9 @@ def pnp_ransac(
         generator: a ``torch.Generator`` on the points' device, for reproducible draws.
         chunk_elements: hypotheses are scored in chunks of about this many (sample,
             hypothesis, point) entries, which bounds the memory.
+        pose_init: ``(R (B, 3, 3), t (B, 3))``, a pose found by other means (e.g. a
+            rigid fit of depth-lifted matches, odometry): no hypotheses are drawn; the
+            refinement rounds start from this pose and its inliers.
 
     Returns:
         A :class:`RansacSolution`; gradients flow from ``R``, ``t``, ``rvec`` and ``cost`` to
@@ -147,6 +151,8 @@ def pnp_ransac(
         raise ValueError("num_hypotheses, refine_rounds, round_size: must be >= 1")
     if not 0 < confidence < 1:
         raise ValueError(f"confidence: must be in (0, 1), got {confidence}")
+    if pose_init is not None:
+        check_pose(*pose_init, ("pose_init[0]", "pose_init[1]"), dims, points_3d, "points_3d")
     dev, f64 = points_3d.device, torch.float64
 
     with torch.no_grad():
@@ -172,6 +178,10 @@ def pnp_ransac(
         R0 = torch.eye(3, dtype=f64, device=dev).expand(B, 3, 3).clone()
         t0 = torch.zeros(B, 3, dtype=f64, device=dev)
         drawn = 0
+        if pose_init is not None:
+            R0 = pose_init[0].detach().to(device=dev, dtype=f64)
+            t0 = pose_init[1].detach().to(device=dev, dtype=f64)
+            drawn = num_hypotheses  # no hypotheses
         while drawn < num_hypotheses:
             H = min(round_size, num_hypotheses - drawn)
             idx = _draw_minimal_sets(B, H, N, k, dev, generator)  # (B, H, k)

@@ -38,6 +38,7 @@ from .train import (
     save_checkpoint,
     train,
 )
+from .verification import VerifiedPairs, kabsch, rigid_ransac, verify_patch_pairs
 
 __all__ = [
     "CoarseAttention",
@@ -55,11 +56,13 @@ __all__ = [
     "Registration",
     "StandInDepthPrior",
     "TrainConfig",
+    "VerifiedPairs",
     "coarse_match",
     "dual_softmax",
     "evaluate",
     "farthest_point_sampling",
     "fine_match",
+    "kabsch",
     "knn",
     "lift_patches",
     "lift_pixels",
@@ -70,7 +73,9 @@ __all__ = [
     "patch_overlaps",
     "patch_pixels",
     "pose_prior_logits",
+    "rigid_ransac",
     "save_checkpoint",
     "set_features",
     "train",
+    "verify_patch_pairs",
 ]

@@ -46,6 +46,7 @@ from .matching import (
     set_features,
 )
 from .prior import StandInDepthPrior
+from .verification import verify_patch_pairs
 
 __all__ = ["ModelConfig", "ModelOutput", "ReferenceModel", "Registration"]
 
@@ -88,6 +89,16 @@ class ModelConfig:
             (:func:`~diffreg_ops.models.pose_prior_logits`, normalised-ray units), under
             the identity pose unless :meth:`ReferenceModel.register` gets ``pose_prior``;
             0: no prior.
+        coarse_verify: inference, ``rgbd`` only: metres, the threshold of the geometric
+            verification of the coarse matches
+            (:func:`~diffreg_ops.models.verify_patch_pairs`: the patch pairs that agree
+            with the rigid motion most candidates agree with, from the nodes to the lifted
+            patch centres, are matched first); 0: off.
+        verify_candidates: the best-scoring patch pairs that vote in the verification.
+        verify_hypotheses: RANSAC hypotheses of the verification.
+        verify_threshold: pixels: with the verification, PnP-RANSAC draws no hypotheses;
+            BPnP refines from the verified motion on the correspondences it reprojects
+            within this threshold (``pose_init`` of :func:`~diffreg_ops.pnp_ransac`).
         hessian: ``"exact"`` or ``"gauss_newton"``, the BPnP backward.
         ransac_threshold: pixels, RANSAC's inlier threshold at inference.
         ransac_hypotheses: RANSAC hypotheses at inference.
@@ -129,6 +140,10 @@ class ModelConfig:
     dct_hidden: int = 64
     use_dct: bool = True
     coarse_prior_sigma: float = 0.0
+    coarse_verify: float = 0.0
+    verify_candidates: int = 256
+    verify_hypotheses: int = 1024
+    verify_threshold: float = 4.0
     hessian: str = "exact"
     ransac_threshold: float = 3.0
     ransac_hypotheses: int = 512
@@ -154,6 +169,10 @@ class ModelConfig:
         check_choice(self.hessian, "hessian", Hessian)
         if not self.coarse_prior_sigma >= 0:
             raise ValueError(f"coarse_prior_sigma: expected >= 0, got {self.coarse_prior_sigma!r}")
+        if not self.coarse_verify >= 0:
+            raise ValueError(f"coarse_verify: expected >= 0, got {self.coarse_verify!r}")
+        if self.coarse_verify > 0 and self.image_input != "rgbd":
+            raise ValueError("coarse_verify: needs image_input = 'rgbd' (lifted patch centres)")
         self.csd_t_range = (float(self.csd_t_range[0]), float(self.csd_t_range[1]))
 
     @classmethod
@@ -319,7 +338,7 @@ class ReferenceModel(nn.Module):
         patch_rays = _image_rays(
             image.shape[-2], image.shape[-1], K, image, ImageEncoder.patch
         ).flatten(1, 2)
-        patch_valid = None
+        patch_valid = centres = None
         if rgbd:
             assert depth is not None
             centres, patch_valid = lift_patches(depth, K, ImageEncoder.patch)
@@ -346,6 +365,7 @@ class ReferenceModel(nn.Module):
             "nodes": pts.nodes,
             "patch_rays": patch_rays,
             "patch_valid": patch_valid,
+            "centres": centres,
             "hf": hf,
             "wf": wf,
             "grid": _fine_grid(image.shape[-2], image.shape[-1], ImageEncoder.stride, image),
@@ -604,8 +624,24 @@ class ReferenceModel(nn.Module):
             sim = sim + cfg.temperature * prior  # logits sim / T + log-prior
         scores = dual_softmax(sim, cfg.temperature).flatten(1)
         nc = e["c3"].shape[1]
-        if patch_pairs is None:
-            top = scores.topk(min(cfg.test_patches, scores.shape[1]), dim=1)
+        num = min(cfg.test_patches, scores.shape[1])
+        verified = None
+        if patch_pairs is None and cfg.coarse_verify > 0:
+            verified = verify_patch_pairs(
+                scores.reshape(sim.shape),
+                e["centres"],
+                e["nodes"],
+                num,
+                cfg.coarse_verify,
+                candidates=min(cfg.verify_candidates, scores.shape[1]),
+                num_hypotheses=cfg.verify_hypotheses,
+                patch_valid=e["patch_valid"],
+                generator=generator,
+            )
+            patch_idx, node_idx = verified.patch_idx, verified.node_idx
+            score = torch.gather(scores, 1, patch_idx * nc + node_idx)
+        elif patch_pairs is None:
+            top = scores.topk(num, dim=1)
             patch_idx, node_idx, score = top.indices // nc, top.indices % nc, top.values
         else:
             patch_idx, node_idx = patch_pairs
@@ -614,14 +650,17 @@ class ReferenceModel(nn.Module):
         x, offsets = self._offsets(e, corr, points, K)
         if cfg.use_dct if use_dct is None else use_dct:
             x = x + offsets
+        # with a verified rigid motion, BPnP refines from it on the matches it reprojects
+        # within verify_threshold; otherwise PnP-RANSAC draws its own hypotheses
         sol = pnp_ransac(
             x,
             corr.pixels.expand(b, -1, -1),
             K,
-            threshold=cfg.ransac_threshold,
+            threshold=cfg.ransac_threshold if verified is None else cfg.verify_threshold,
             num_hypotheses=cfg.ransac_hypotheses,
             hessian=cfg.hessian,
             generator=generator,
+            pose_init=None if verified is None else (verified.R, verified.t),
         )
         return Registration(
             sol.R,

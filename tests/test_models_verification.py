@@ -1,0 +1,145 @@
+"""Geometric verification of the coarse matches: Kabsch, rigid RANSAC, ranking, the model."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from hypothesis import given
+from hypothesis import strategies as st
+
+from diffreg_ops import ShapeError, axis_angle_to_matrix, rotation_angle_between
+from diffreg_ops.models import (
+    ModelConfig,
+    ReferenceModel,
+    kabsch,
+    rigid_ransac,
+    verify_patch_pairs,
+)
+
+from .test_models import TINY, _batch
+
+F64 = torch.float64
+
+
+def _motion(seed: int, batch: int = 1) -> tuple[torch.Tensor, torch.Tensor]:
+    g = torch.Generator().manual_seed(seed)
+    R = axis_angle_to_matrix(torch.randn(batch, 3, generator=g, dtype=F64))
+    return R, torch.randn(batch, 3, generator=g, dtype=F64)
+
+
+@given(st.integers(0, 10_000), st.integers(3, 30))
+def test_kabsch_recovers_any_rigid_motion(seed: int, n: int) -> None:
+    R, t = _motion(seed)
+    src = torch.randn(1, n, 3, generator=torch.Generator().manual_seed(seed + 1), dtype=F64)
+    R_fit, t_fit = kabsch(src, src @ R.transpose(1, 2) + t[:, None])
+    torch.testing.assert_close(R_fit, R, atol=1e-8, rtol=0)
+    torch.testing.assert_close(t_fit, t, atol=1e-8, rtol=0)
+
+
+def test_kabsch_is_a_rotation_weighted_and_batched(dtype: torch.dtype) -> None:
+    R, t = _motion(1, batch=4)
+    g = torch.Generator().manual_seed(2)
+    src = torch.randn(4, 12, 3, generator=g, dtype=F64)
+    dst = src @ R.transpose(1, 2) + t[:, None]
+    dst[:, :4] = torch.randn(4, 4, 3, generator=g, dtype=F64)  # outliers, weight 0 below
+    w = torch.ones(4, 12, dtype=F64)
+    w[:, :4] = 0
+    R_fit, t_fit = kabsch(src.to(dtype), dst.to(dtype), w.to(dtype))
+    assert R_fit.dtype == dtype and R_fit.shape == (4, 3, 3) and t_fit.shape == (4, 3)
+    tol = 1e-4 if dtype == torch.float32 else 1e-10
+    torch.testing.assert_close(R_fit.double(), R, atol=tol, rtol=0)
+    # a mirrored target still gives a proper rotation (det +1), never a reflection
+    mirror = src * torch.tensor([1.0, 1.0, -1.0], dtype=F64)
+    R_m, _ = kabsch(src, mirror)
+    torch.testing.assert_close(torch.linalg.det(R_m), torch.ones(4, dtype=F64))
+    # no weight at all: the identity
+    R_0, _ = kabsch(src, dst, torch.zeros(4, 12, dtype=F64))
+    torch.testing.assert_close(R_0, torch.eye(3, dtype=F64).expand(4, 3, 3))
+    with pytest.raises(ShapeError, match="dst"):
+        kabsch(src, dst[:, :5])
+    with pytest.raises(ShapeError, match="weight"):
+        kabsch(src, dst, w[:, :5])
+
+
+def test_rigid_ransac_finds_the_motion_among_outliers(device: torch.device) -> None:
+    R, t = _motion(3, batch=2)
+    g = torch.Generator().manual_seed(4)
+    src = torch.randn(2, 60, 3, generator=g, dtype=F64)
+    noise = 0.005 * torch.randn(2, 60, 3, generator=g, dtype=F64)
+    dst = src @ R.transpose(1, 2) + t[:, None] + noise
+    out = torch.zeros(2, 60, dtype=torch.bool)
+    out[:, :30] = True  # 50 % outliers
+    dst[out] = torch.randn(60, 3, generator=g, dtype=F64) * 2
+    valid = torch.ones(2, 60, dtype=torch.bool)
+    valid[1, 30:40] = False  # never drawn nor counted
+    R_fit, t_fit, inl = rigid_ransac(
+        src.to(device), dst.to(device), 0.03, num_hypotheses=256, valid=valid.to(device),
+        generator=torch.Generator(device=device).manual_seed(0),
+    )  # fmt: skip
+    assert float(rotation_angle_between(R_fit.cpu(), R).max()) < 0.5
+    assert float((t_fit.cpu() - t).norm(dim=-1).max()) < 0.01
+    inl = inl.cpu()
+    assert not bool((inl & out).any())
+    assert int(inl[0].sum()) == 30 and int(inl[1].sum()) == 20
+    with pytest.raises(ValueError, match="threshold"):
+        rigid_ransac(src, dst, 0.0)
+    with pytest.raises(ValueError, match="at least 3"):
+        rigid_ransac(src[:, :2], dst[:, :2], 0.1)
+    with pytest.raises(ShapeError, match="valid"):
+        rigid_ransac(src, dst, 0.1, valid=valid[:, :5])
+
+
+def test_verify_patch_pairs_ranks_the_consistent_pairs_first() -> None:
+    R, t = _motion(5)
+    g = torch.Generator().manual_seed(6)
+    nodes = torch.randn(1, 20, 3, generator=g, dtype=F64)
+    centres = nodes @ R.transpose(1, 2) + t[:, None]  # patch i shows node i
+    scores = 0.3 * torch.eye(20, dtype=F64)[None]
+    wrong = torch.arange(20).roll(1)
+    scores[0, torch.arange(20), wrong] = 0.9  # ... but the features prefer i -> i - 1
+    scores[0, :8] = 0.3 * torch.eye(20, dtype=F64)[:8] + 0.6 * (
+        torch.arange(20)[None] == torch.arange(8)[:, None]
+    )  # for 8 patches the features are right: 8 votes for the truth, 12 for junk
+    valid = torch.ones(1, 20, dtype=torch.bool)
+    valid[0, 3] = False  # a patch without depth: never consistent
+    v = verify_patch_pairs(
+        scores, centres, nodes, 19, 0.01, candidates=20, num_hypotheses=512,
+        patch_valid=valid, generator=torch.Generator().manual_seed(0),
+    )  # fmt: skip
+    assert v.patch_idx.shape == v.consistent.shape == (1, 19)
+    assert float(rotation_angle_between(v.R, R).max()) < 1e-4
+    # the 19 valid true pairs come first, whatever the features preferred
+    assert bool(v.consistent.all()) and bool((v.patch_idx == v.node_idx).all())
+    assert 3 not in v.patch_idx.tolist()
+    with pytest.raises(ValueError, match="candidates"):
+        verify_patch_pairs(scores, centres, nodes, 4, 0.1, candidates=2)
+    with pytest.raises(ValueError, match="num"):
+        verify_patch_pairs(scores, centres, nodes, 401, 0.1)
+    with pytest.raises(ShapeError, match="centres"):
+        verify_patch_pairs(scores, centres[:, :5], nodes, 4, 0.1)
+
+
+def test_model_verification_refines_from_the_verified_motion() -> None:
+    torch.manual_seed(0)
+    cfg = {**TINY, "verify_candidates": 32, "verify_hypotheses": 64}
+    model = ReferenceModel(ModelConfig(image_input="rgbd", coarse_verify=0.3, **cfg)).eval()
+    b = _batch()
+    reg = model.register(
+        b.image, b.points, b.K, b.depth, generator=torch.Generator().manual_seed(0)
+    )
+    m = TINY["test_patches"] * TINY["per_patch"]
+    assert reg.R.shape == (2, 3, 3) and reg.inliers.shape == (2, m)
+    again = model.register(
+        b.image, b.points, b.K, b.depth, generator=torch.Generator().manual_seed(0)
+    )
+    assert torch.equal(reg.R, again.R) and torch.equal(reg.patch_idx, again.patch_idx)
+    # PnP-RANSAC draws no hypotheses: it refines from the verified motion
+    model.config.ransac_hypotheses = 4096
+    more = model.register(
+        b.image, b.points, b.K, b.depth, generator=torch.Generator().manual_seed(0)
+    )
+    assert torch.equal(reg.R, more.R) and torch.equal(reg.inliers, more.inliers)
+    with pytest.raises(ValueError, match="coarse_verify"):
+        ModelConfig(coarse_verify=0.3)  # needs the depth: image_input = "rgbd"
+    with pytest.raises(ValueError, match="coarse_verify"):
+        ModelConfig(image_input="rgbd", coarse_verify=-1.0)
