@@ -174,6 +174,7 @@ def _eval(args: argparse.Namespace) -> int:
             args.config,
             args.checkpoint,
             use_dct=False if args.no_dct else None,
+            verify=False if args.no_verify else None,
             progress=not args.no_progress,
             oracle_coarse=args.oracle_coarse,
             prior_sigma=args.prior_sigma,
@@ -261,6 +262,11 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("config", help="TOML file (its [data] table names the held-out pairs)")
     ev.add_argument("checkpoint", help="a .pt checkpoint of diffreg-ops train")
     ev.add_argument("--no-dct", action="store_true", help="skip the DCT offsets (ablation)")
+    ev.add_argument(
+        "--no-verify",
+        action="store_true",
+        help="skip the geometric verification of the coarse matches (ablation)",
+    )
     ev.add_argument(
         "--oracle-coarse",
         action="store_true",

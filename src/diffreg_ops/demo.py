@@ -2,12 +2,13 @@
 
 It renders synthetic image / point cloud pairs (:class:`~diffreg_ops.data.SyntheticPairs`,
 scenes held out from training), registers them with the reference model's shipped
-checkpoint (:func:`~diffreg_ops.models.load_pretrained`: coarse-to-fine matching, DCT
-offsets, :func:`~diffreg_ops.pnp_ransac` with :func:`~diffreg_ops.bpnp` refinement), prints
-IR / FMR / RR / RRE / RTE and the time, and writes a picture like the paper's qualitative
-figure: the image and the cloud side by side with the correspondences the pose was fitted
-to (the RANSAC inliers; green within 5 cm under the ground truth, red otherwise), and the
-cloud projected under the predicted pose over the image.
+checkpoint (:func:`~diffreg_ops.models.load_pretrained`: coarse matching verified with the
+image's depth, fine matching, DCT offsets, :func:`~diffreg_ops.pnp_ransac` with
+:func:`~diffreg_ops.bpnp` refinement), prints IR / FMR / RR / RRE / RTE and the time, and
+writes a picture like the paper's qualitative figure: the image and the cloud side by side
+with the correspondences the pose was fitted to (the PnP inliers; green within 5 cm under
+the ground truth, red otherwise), and the cloud projected under the predicted pose over the
+image.
 """
 
 from __future__ import annotations
@@ -131,7 +132,7 @@ def run_demo(
     Returns:
         ``ir``, ``fmr``, ``rr``, ``rre_deg``, ``rte_m`` (means over the pairs; RRE / RTE over
         the registered ones, NaN if none), ``converged`` (fraction), ``seconds``; with
-        ``out``, also ``inliers_correct``: the share of the first pair's RANSAC inliers
+        ``out``, also ``inliers_correct``: the share of the first pair's PnP inliers
         (the correspondences drawn in the figure) within 5 cm.
 
     Raises:
@@ -207,8 +208,13 @@ def run_demo(
     )
     seen = "RGB-D: the image and its own depth map" if rgbd else "RGB: the image only"
     print(f"  model input: {seen} (and the point cloud)")
-    print("  reference model (shipped checkpoint): coarse-to-fine matching -> DCT ->")
-    print("  pnp_ransac -> bpnp refinement")
+    if model.config.coarse_verify > 0:
+        print("  reference model (shipped checkpoint): coarse matching -> verified with the")
+        print("  depth (one rigid motion of the patch pairs) -> fine matching -> DCT -> bpnp")
+        print(f"  refinement from it on the matches within {model.config.verify_threshold:g} px")
+    else:
+        print("  reference model (shipped checkpoint): coarse-to-fine matching -> DCT ->")
+        print("  pnp_ransac -> bpnp refinement")
     print(f"  IR  (inlier ratio, 5 cm):        {100 * res['ir']:.1f} %")
     print(f"  FMR (IR >= 10 %):                {100 * res['fmr']:.1f} %")
     print(f"  RR  (RMSE < 10 cm):              {100 * res['rr']:.1f} %")
@@ -221,7 +227,7 @@ def run_demo(
         )
     if out is not None:
         print(
-            f"  figure: {out} (pair 0: its {int(reg.inliers[0].sum())} RANSAC inliers, "
+            f"  figure: {out} (pair 0: the {int(reg.inliers[0].sum())} PnP inliers, "
             f"{100 * res['inliers_correct']:.0f} % of them within 5 cm: green)"
         )
     print(f"  time: {res['seconds']:.2f} s (data {t_data:.2f} s, registration {t_reg:.2f} s)")

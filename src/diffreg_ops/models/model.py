@@ -571,6 +571,7 @@ class ReferenceModel(nn.Module):
         depth: torch.Tensor | None = None,
         *,
         use_dct: bool | None = None,
+        verify: bool | None = None,
         generator: torch.Generator | None = None,
         patch_pairs: tuple[torch.Tensor, torch.Tensor] | None = None,
         pose_prior: tuple[torch.Tensor, torch.Tensor] | None = None,
@@ -585,6 +586,8 @@ class ReferenceModel(nn.Module):
             depth: :math:`(B, 1, H, W)` the image's own depth (0 where missing); required
                 with ``image_input = "rgbd"``, ignored otherwise.
             use_dct: override ``config.use_dct``.
+            verify: ``False`` turns the geometric verification of the coarse matches off
+                (``config.coarse_verify``); ``None`` or ``True``: the config's.
             generator: RANSAC's random draws.
             patch_pairs: ``(patch_idx, node_idx)``, each :math:`(B, K)` int64, to use in
                 place of the predicted coarse matches (e.g. ground-truth pairs, which
@@ -626,7 +629,7 @@ class ReferenceModel(nn.Module):
         nc = e["c3"].shape[1]
         num = min(cfg.test_patches, scores.shape[1])
         verified = None
-        if patch_pairs is None and cfg.coarse_verify > 0:
+        if patch_pairs is None and cfg.coarse_verify > 0 and verify is not False:
             verified = verify_patch_pairs(
                 scores.reshape(sim.shape),
                 e["centres"],

@@ -560,6 +560,7 @@ def evaluate(
     *,
     batch_size: int = 4,
     use_dct: bool | None = None,
+    verify: bool | None = None,
     seed: int = 0,
     progress: bool = True,
     device: str | torch.device = "cpu",
@@ -578,6 +579,7 @@ def evaluate(
         data: held-out pairs.
         batch_size: pairs per forward pass.
         use_dct: override ``model.config.use_dct``.
+        verify: ``False`` turns the geometric verification of the coarse matches off.
         seed: RANSAC seed.
         progress: show a tqdm bar.
         device: where to run.
@@ -618,6 +620,7 @@ def evaluate(
             b.K,
             b.depth if rgbd else None,
             use_dct=use_dct,
+            verify=verify,
             generator=gen,
             patch_pairs=pairs,
             prior_sigma=prior_sigma,
@@ -660,6 +663,7 @@ def evaluate_command(
     use_dct: bool | None = None,
     progress: bool = True,
     out: Any = None,
+    verify: bool | None = None,
     oracle_coarse: bool = False,
     prior_sigma: float | None = None,
     protocol: Literal["diffreg", "2d3dmatr"] = "diffreg",
@@ -671,6 +675,8 @@ def evaluate_command(
         config: TOML config (its ``[data]`` names the held-out pairs).
         checkpoint: the checkpoint.
         use_dct: ``False`` skips the DCT offsets; ``None``: the config's ``use_dct``.
+        verify: ``False`` skips the geometric verification of the coarse matches;
+            ``None``: the checkpoint's ``coarse_verify``.
         progress: show a tqdm bar.
         out: text stream (default stdout).
         oracle_coarse: ground-truth patch pairs instead of the predicted ones (see
@@ -705,6 +711,7 @@ def evaluate_command(
         data,
         batch_size=train_cfg.eval_batch_size,
         use_dct=use_dct,
+        verify=verify,
         progress=progress,
         device=_device(train_cfg.device),
         oracle_coarse=oracle_coarse,

@@ -1,0 +1,69 @@
+"""Evaluate one checkpoint under several inference settings (a sweep on validation pairs).
+
+Each ``--set`` is one row: comma-separated ``key=value`` overrides of the checkpoint's
+:class:`~diffreg_ops.models.ModelConfig` (inference keys such as ``test_patches``,
+``ransac_threshold``, ``coarse_verify``, ``verify_threshold``; training is unchanged).
+Choose settings on a validation folder, never on the held-out pairs::
+
+    diffreg-ops make-data --out data/synthetic/val --scenes 10 --pairs-per-scene 4 \\
+        --seed 3000 --split test
+    python benchmarks/diag_inference.py src/diffreg_ops/models/configs/reference.toml \\
+        src/diffreg_ops/models/checkpoints/reference.pt --root data/synthetic/val \\
+        --set coarse_verify=0 --set coarse_verify=0.3,verify_threshold=3
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import time
+from typing import Any
+
+import torch
+
+from diffreg_ops.models import ReferenceModel, evaluate, load_checkpoint, load_config
+from diffreg_ops.models.train import make_dataset
+
+
+def _overrides(text: str, config: Any) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for item in filter(None, text.split(",")):
+        key, value = item.split("=", 1)
+        old = getattr(config, key)
+        out[key] = value.lower() == "true" if isinstance(old, bool) else type(old)(value)
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("config")
+    ap.add_argument("checkpoint")
+    ap.add_argument("--root", help="held-out / validation folder (default: the config's)")
+    ap.add_argument("--set", action="append", default=[], help="key=value,... (one row each)")
+    ap.add_argument("--threads", type=int, default=1)
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    _, data_cfg, train_cfg = load_config(args.config)
+    if args.root:
+        data_cfg.test_root = args.root
+    data = make_dataset(data_cfg, "test")
+    base, _ = load_checkpoint(args.checkpoint)
+    print(f"{len(data)} pairs of {data_cfg.test_root}; checkpoint {args.checkpoint}")
+    print(f"{'setting':48s} {'PIR':>6s} {'IR':>6s} {'FMR':>6s} {'RR':>6s} {'RRE':>6s} {'RTE':>6s}")
+    for row in args.set or [""]:
+        cfg = dataclasses.replace(base.config, **_overrides(row, base.config))
+        model = ReferenceModel(cfg)
+        model.load_state_dict(base.state_dict())
+        t0 = time.perf_counter()
+        s = evaluate(model, data, batch_size=train_cfg.eval_batch_size, progress=False).summary()
+        print(
+            f"{row or 'checkpoint settings':48s} {100 * s.patch_inlier_ratio:6.1f} "
+            f"{100 * s.inlier_ratio:6.1f} {100 * s.feature_matching_recall:6.1f} "
+            f"{100 * s.registration_recall:6.1f} {s.rre:6.2f} {s.rte:6.3f}"
+            f"  ({time.perf_counter() - t0:.0f} s)",
+            flush=True,
+        )
+
+
+if __name__ == "__main__":
+    main()
