@@ -1,10 +1,13 @@
-"""Test helpers: a gradcheck wrapper and comparison tolerances per dtype."""
+"""Test helpers: a gradcheck wrapper, comparison tolerances per dtype, exact ray casts."""
 
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 
+import numpy as np
 import torch
+
+from diffreg_ops.data import SyntheticScene
 
 
 def gradcheck(fn: Callable[..., object], inputs: Sequence[torch.Tensor], **kwargs: float) -> bool:
@@ -22,3 +25,12 @@ def tol(dtype: torch.dtype) -> dict[str, float]:
     if dtype == torch.float64:
         return {"atol": 1e-10, "rtol": 1e-10}
     return {"atol": 1e-4, "rtol": 1e-4}
+
+
+def first_hit(scene: SyntheticScene, c: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Exact first hit along rays c + s d (d with camera z = 1): face index and depth z."""
+    face = np.asarray(scene.intersector().intersects_first(np.repeat(c[None], len(d), 0), d))
+    f = np.maximum(face, 0)
+    n = scene.face_normals[f]
+    s = np.einsum("ij,ij->i", n, scene.face_origins[f] - c) / np.einsum("ij,ij->i", n, d)
+    return face, np.where(face >= 0, s, np.inf)

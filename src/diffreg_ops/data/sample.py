@@ -3,7 +3,7 @@
 A :class:`Sample` is one registration problem with its ground truth: an RGB image, the
 depth map of the same camera, a point cloud in its own frame, the intrinsics, and the
 cloud-to-camera pose ``(R, t)`` (``x_cam = R p + t``, the library's pose convention, see
-:doc:`/conventions`). Synthetic scenes (:mod:`diffreg_ops.data.synthetic`) and the
+:doc:`/conventions`). Synthetic pairs (:mod:`diffreg_ops.data.synthetic`) and the
 2D3D-MATR layout of 7-Scenes / RGB-D Scenes V2 (:mod:`diffreg_ops.data.matr`) both produce
 it, so a model sees one type whatever the source.
 

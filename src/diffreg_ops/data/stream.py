@@ -19,8 +19,10 @@ from typing import Any
 
 import torch
 
+from . import _seeds
 from .sample import Sample
-from .synthetic import _PAIR_OPTIONS, _scene_seed, make_pairs, make_scene
+from .scene import make_scene
+from .synthetic import PAIR_OPTIONS, make_pairs
 
 __all__ = ["SyntheticStream", "subsample_points"]
 
@@ -94,9 +96,9 @@ class SyntheticStream(torch.utils.data.IterableDataset[Sample]):
             raise ValueError(f"rank: expected < world_size={world_size}, got {rank}")
         if num_points is not None and num_points < 1:
             raise ValueError(f"num_points: expected >= 1 or None, got {num_points!r}")
-        unknown = sorted(set(options) - set(_PAIR_OPTIONS))
+        unknown = sorted(set(options) - set(PAIR_OPTIONS))
         if unknown:
-            raise ValueError(f"options: unknown {unknown}; valid: {list(_PAIR_OPTIONS)}")
+            raise ValueError(f"options: unknown {unknown}; valid: {list(PAIR_OPTIONS)}")
         self.seed, self.pairs_per_scene, self.num_points = seed, pairs_per_scene, num_points
         self.rank, self.world_size, self.start = rank, world_size, start
         self.shuffle_buffer, self.options = shuffle_buffer, options
@@ -111,11 +113,11 @@ class SyntheticStream(torch.utils.data.IterableDataset[Sample]):
 
     def scene_seed(self, index: int) -> int:
         """The :func:`~diffreg_ops.data.make_scene` seed of scene ``index``."""
-        return _scene_seed(self.seed, index)
+        return _seeds.scene_seed(self.seed, index)
 
     def _pairs(self, worker: int, num_workers: int) -> Iterator[Sample]:
         g = torch.Generator().manual_seed(
-            _scene_seed(self.seed, 0x5AB5 + self.rank * num_workers + worker) + self.start
+            _seeds.scene_seed(self.seed, 0x5AB5 + self.rank * num_workers + worker) + self.start
         )
         for s in self.scene_indices(worker, num_workers):
             scene = make_scene(self.scene_seed(s), name=f"stream-{self.seed}-{s:07d}")
@@ -132,7 +134,7 @@ class SyntheticStream(torch.utils.data.IterableDataset[Sample]):
         info = torch.utils.data.get_worker_info()
         worker, num_workers = (0, 1) if info is None else (info.id, info.num_workers)
         g = torch.Generator().manual_seed(
-            _scene_seed(self.seed, 0xB0F + self.rank * num_workers + worker) + self.start
+            _seeds.scene_seed(self.seed, 0xB0F + self.rank * num_workers + worker) + self.start
         )
         buffer: list[Sample] = []
         for p in self._pairs(worker, num_workers):

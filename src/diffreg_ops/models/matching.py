@@ -22,6 +22,7 @@ import torch.nn.functional as F
 
 from .._checks import check_shape
 from ..camera import transform_points
+from ..data.clouds import nearest_pixel_visibility
 from .encoders import _gather, _ray_depth
 
 __all__ = [
@@ -159,7 +160,9 @@ def patch_overlaps(
     """Ground-truth overlaps of image patches and point patches.
 
     A point is **visible** when it projects into the image in front of the camera and its
-    depth agrees with the depth map (nearest pixel) within ``tolerance`` metres.
+    depth agrees with the depth map (nearest pixel) within ``tolerance`` metres
+    (``nearest_pixel_visibility`` of :mod:`diffreg_ops.data.clouds`, which says why this is
+    not :func:`~diffreg_ops.data.cloud_visibility`).
 
     Args:
         points: :math:`(B, N, 3)` points (cloud frame).
@@ -178,6 +181,7 @@ def patch_overlaps(
         :class:`PatchOverlaps`.
 
     Raises:
+        ShapeError: wrong shapes of ``points``, ``depth``, ``K``, ``R`` or ``t``.
         ValueError: if ``patch`` is not a multiple of ``stride``.
 
     Example:
@@ -196,18 +200,9 @@ def patch_overlaps(
     hf, wf = h // stride, w // stride
     cells = patch // stride
     num_patches = (h // patch) * (w // patch)
-    x = transform_points(points, R, t)
-    z = x[..., 2]
-    zs = z.clamp_min(1e-6)
-    u = K[:, None, 0, 0] * x[..., 0] / zs + K[:, None, 0, 2]
-    v = K[:, None, 1, 1] * x[..., 1] / zs + K[:, None, 1, 2]
-    ui, vi = u.round().long(), v.round().long()
-    inside = (z > 1e-3) & (ui >= 0) & (ui < w) & (vi >= 0) & (vi < h)
-    flat = (vi.clamp(0, h - 1) * w + ui.clamp(0, w - 1)).long()
-    d = torch.gather(depth.reshape(b, -1), 1, flat)
-    visible = inside & (d > 0) & ((d - z).abs() < tolerance)
-    fi = (vi.clamp(0, h - 1) + stride // 2) // stride
-    fj = (ui.clamp(0, w - 1) + stride // 2) // stride
+    visible, pixel = nearest_pixel_visibility(points, depth, K, R, t, tolerance)
+    fi = (pixel[..., 1] + stride // 2) // stride
+    fj = (pixel[..., 0] + stride // 2) // stride
     fine_idx = fi.clamp(max=hf - 1) * wf + fj.clamp(max=wf - 1)
     point_pixel = torch.where(visible, fine_idx, torch.full_like(fine_idx, -1))
 
