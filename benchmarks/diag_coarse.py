@@ -26,10 +26,10 @@ def coarse_ranks(model: ReferenceModel, data: PreparedPairs, batch_size: int = 4
         for start in range(0, len(data), batch_size):
             b = data.batch(list(range(start, min(start + batch_size, len(data)))))
             depth = b.depth if model.config.image_input == "rgbd" else None
-            e = model._encode(b.image, b.points, b.K, depth, torch.Generator().manual_seed(0))
-            gt = patch_overlaps(b.points, e["groups"], b.depth, b.K, b.R, b.t)
+            e = model.encode(b.image, b.points, b.K, depth, torch.Generator().manual_seed(0))
+            gt = patch_overlaps(b.points, e.groups, b.depth, b.K, b.R, b.t)
             quality = torch.minimum(gt.overlap_2d, gt.overlap_3d)
-            sim = e["c2"] @ e["c3"].transpose(1, 2)
+            sim = e.coarse_2d @ e.coarse_3d.transpose(1, 2)
             best = torch.gather(sim, 2, quality.argmax(-1, keepdim=True))
             ranks.append((sim > best).sum(-1)[quality.amax(-1) > 0.2])
     return torch.cat(ranks).float()

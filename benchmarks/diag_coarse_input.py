@@ -161,7 +161,7 @@ def main() -> None:
         num, den = F.avg_pool2d(b.depth * valid, s), F.avg_pool2d(valid, s)
         ok = den > 0.5
         target = (num / den.clamp_min(1e-6)).clamp_min(1e-3).log()
-        pred = depth_head(e["fine_raw_2d"]).transpose(1, 2).reshape(target.shape) + 1.0
+        pred = depth_head(e.fine_2d).transpose(1, 2).reshape(target.shape) + 1.0
         return (pred - target).abs()[ok].mean()
 
     def image_of(b: Batch) -> torch.Tensor:
@@ -193,8 +193,8 @@ def main() -> None:
         for i in range(0, len(idx), 4):
             b = data.batch(idx[i : i + 4])
             gt = overlaps(b)
-            e = model._encode(image_of(b), b.points, b.K)
-            sim = e["c2"] @ e["c3"].transpose(1, 2)
+            e = model.encode(image_of(b), b.points, b.K)
+            sim = e.coarse_2d @ e.coarse_3d.transpose(1, 2)
             q = torch.minimum(gt.overlap_2d, gt.overlap_3d)
             best = sim.gather(-1, q.argmax(-1, keepdim=True))
             out.append((sim > best).sum(-1).float()[q.amax(-1) > 0.2])
@@ -217,10 +217,10 @@ def main() -> None:
             break
         b = _batches(train, step, 4)
         gt = overlaps(b)
-        e = model._encode(image_of(b), b.points, b.K)
+        e = model.encode(image_of(b), b.points, b.K)
         loss = coarse_circle_loss(
-            e["c2"],
-            e["c3"],
+            e.coarse_2d,
+            e.coarse_3d,
             gt.overlap_2d,
             gt.overlap_3d,
             valid_2d=gt.pixel_valid,

@@ -303,3 +303,26 @@ def test_no_dct_model_trains_without_offsets() -> None:
     out.loss.backward()
     assert all(p.grad is None for p in model.dct.parameters())  # the MLP takes no part
     assert model.image_encoder.stem[0].weight.grad is not None
+
+
+@pytest.mark.parametrize("image_input", ["rgb", "rgbd"])
+def test_encode_returns_the_documented_shapes(image_input: str) -> None:
+    torch.manual_seed(0)
+    model = ReferenceModel(ModelConfig(image_input=image_input, **TINY)).eval()
+    b = _batch()
+    with torch.no_grad():
+        e = model.encode(b.image, b.points, b.K, b.depth)
+    p, nc, c = 48 * 64 // 64, TINY["num_nodes"], TINY["coarse_dim"]
+    assert e.coarse_2d.shape == (2, p, c) and e.coarse_3d.shape == (2, nc, c)
+    torch.testing.assert_close(e.coarse_2d.norm(dim=-1), torch.ones(2, p))
+    assert e.fine_shape == (24, 32) and e.fine_2d.shape == (2, 24 * 32, TINY["fine_dim"])
+    assert e.fine_3d.shape == (2, b.points.shape[1], TINY["fine_dim"])
+    assert e.groups.shape == (2, nc, TINY["group_size"]) and e.nodes.shape == (2, nc, 3)
+    assert e.patch_rays.shape == (2, p, 2) and e.grid.shape == (24 * 32, 2)
+    if image_input == "rgb":
+        assert e.patch_valid is None and e.centres is None
+    else:
+        assert e.patch_valid is not None and e.patch_valid.shape == (2, p)
+        assert e.centres is not None and e.centres.shape == (2, p, 3)
+    reg = model.register(b.image, b.points, b.K, b.depth)
+    assert torch.equal(reg.groups, e.groups)  # the nodes the patch pairs index

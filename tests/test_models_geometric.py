@@ -152,12 +152,12 @@ def test_rgbd_coarse_features_do_not_depend_on_the_cloud_frame_origin() -> None:
     b = _batch()
     gen = lambda: torch.Generator().manual_seed(0)
     with torch.no_grad():
-        e = model._encode(b.image, b.points, b.K, b.depth, gen())
-        moved = model._encode(
+        e = model.encode(b.image, b.points, b.K, b.depth, gen())
+        moved = model.encode(
             b.image, b.points + torch.tensor([1.0, -0.5, 2.0]), b.K, b.depth, gen()
         )
-    torch.testing.assert_close(e["c3"], moved["c3"], atol=1e-5, rtol=1e-4)
-    torch.testing.assert_close(e["c2"], moved["c2"], atol=1e-5, rtol=1e-4)
+    torch.testing.assert_close(e.coarse_3d, moved.coarse_3d, atol=1e-5, rtol=1e-4)
+    torch.testing.assert_close(e.coarse_2d, moved.coarse_2d, atol=1e-5, rtol=1e-4)
 
 
 def test_image_input_is_checked() -> None:

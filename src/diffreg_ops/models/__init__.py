@@ -26,7 +26,7 @@ from .matching import (
     pose_prior_logits,
     set_features,
 )
-from .model import ModelConfig, ModelOutput, ReferenceModel, Registration
+from .model import Encoding, ModelConfig, ModelOutput, ReferenceModel, Registration
 from .prior import StandInDepthPrior, load_diffusers_prior
 from .train import (
     DataConfig,
@@ -45,6 +45,7 @@ __all__ = [
     "Correspondences",
     "DataConfig",
     "DistanceEmbedding",
+    "Encoding",
     "ImageEncoder",
     "ImageFeatures",
     "ModelConfig",

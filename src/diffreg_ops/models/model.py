@@ -48,7 +48,7 @@ from .matching import (
 from .prior import StandInDepthPrior
 from .verification import verify_patch_pairs
 
-__all__ = ["ModelConfig", "ModelOutput", "ReferenceModel", "Registration"]
+__all__ = ["Encoding", "ModelConfig", "ModelOutput", "ReferenceModel", "Registration"]
 
 ImageInput = Literal["rgb", "rgbd"]
 GeometricEmbedding = Literal["distance", "offset"]
@@ -224,6 +224,8 @@ class Registration(NamedTuple):
         converged: :math:`(B,)` bool.
         patch_idx: :math:`(B, K)` matched image patches.
         node_idx: :math:`(B, K)` matched point patches.
+        groups: :math:`(B, N_c, G)` the points of every node's patch (``node_idx`` indexes
+            its second dimension).
     """
 
     R: torch.Tensor
@@ -235,6 +237,41 @@ class Registration(NamedTuple):
     converged: torch.Tensor
     patch_idx: torch.Tensor
     node_idx: torch.Tensor
+    groups: torch.Tensor
+
+
+class Encoding(NamedTuple):
+    """What the encoders make of a batch: the input of the matching (:meth:`ReferenceModel.encode`).
+
+    ``P = H W / 64`` image patches (8 x 8 pixels, row-major), ``N_c`` point nodes,
+    ``H_f W_f`` fine pixels (every 2 pixels).
+
+    Attributes:
+        coarse_2d: :math:`(B, P, C)` L2-normalised patch features (after the attention).
+        coarse_3d: :math:`(B, N_c, C)` L2-normalised node features.
+        fine_2d: :math:`(B, H_f W_f, C_f)` fine pixel features (not normalised).
+        fine_3d: :math:`(B, N, C_f)` point features (not normalised).
+        groups: :math:`(B, N_c, G)` int64, the points of each node's patch.
+        nodes: :math:`(B, N_c, 3)` node positions (cloud frame).
+        patch_rays: :math:`(B, P, 2)` normalised rays of the patch centres.
+        patch_valid: :math:`(B, P)` bool, patches with depth; ``None`` for RGB input.
+        centres: :math:`(B, P, 3)` camera-frame patch centres lifted with the depth;
+            ``None`` for RGB input.
+        fine_shape: ``(H_f, W_f)``.
+        grid: :math:`(H_f W_f, 2)` pixel coordinates of the fine pixels.
+    """
+
+    coarse_2d: torch.Tensor
+    coarse_3d: torch.Tensor
+    fine_2d: torch.Tensor
+    fine_3d: torch.Tensor
+    groups: torch.Tensor
+    nodes: torch.Tensor
+    patch_rays: torch.Tensor
+    patch_valid: torch.Tensor | None
+    centres: torch.Tensor | None
+    fine_shape: tuple[int, int]
+    grid: torch.Tensor
 
 
 def _per_sample_mean(values: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
@@ -320,14 +357,30 @@ class ReferenceModel(nn.Module):
         ]
 
     # -- shared -------------------------------------------------------------------------
-    def _encode(
+    def encode(
         self,
         image: torch.Tensor,
         points: torch.Tensor,
         K: torch.Tensor,
         depth: torch.Tensor | None = None,
         generator: torch.Generator | None = None,
-    ) -> dict[str, Any]:
+    ) -> Encoding:
+        """Run both encoders and the coarse attention (what training and inference share).
+
+        Args:
+            image: :math:`(B, 3, H, W)` RGB in ``[0, 1]``, ``H`` and ``W`` multiples of 8.
+            points: :math:`(B, N, 3)` clouds.
+            K: :math:`(B, 3, 3)` intrinsics.
+            depth: :math:`(B, 1, H, W)` the image's depth (0 where missing); required with
+                ``image_input = "rgbd"``, ignored otherwise.
+            generator: the draws of the lifted pixels (``rgbd``).
+
+        Returns:
+            :class:`Encoding`.
+
+        Raises:
+            ValueError: ``depth`` missing for an ``rgbd`` model.
+        """
         rgbd = self.config.image_input == "rgbd"
         if rgbd and depth is None:
             raise ValueError("depth: required by a model with image_input = 'rgbd'")
@@ -354,41 +407,38 @@ class ReferenceModel(nn.Module):
                 c2, c3 = self.coarse_attention(c2, patch_rays, c3, _ray_depth(pts.nodes))
         if self.config.centre_features:
             c2, c3 = c2 - c2.mean(1, keepdim=True), c3 - c3.mean(1, keepdim=True)
-        return {
-            "c2": F.normalize(c2, dim=-1),
-            "c3": F.normalize(c3, dim=-1),
-            "f2": F.normalize(img.fine.flatten(2).transpose(1, 2), dim=-1),
-            "f3": F.normalize(pts.fine, dim=-1),
-            "fine_raw_2d": img.fine.flatten(2).transpose(1, 2),
-            "fine_raw_3d": pts.fine,
-            "groups": pts.groups,
-            "nodes": pts.nodes,
-            "patch_rays": patch_rays,
-            "patch_valid": patch_valid,
-            "centres": centres,
-            "hf": hf,
-            "wf": wf,
-            "grid": _fine_grid(image.shape[-2], image.shape[-1], ImageEncoder.stride, image),
-        }
+        return Encoding(
+            coarse_2d=F.normalize(c2, dim=-1),
+            coarse_3d=F.normalize(c3, dim=-1),
+            fine_2d=img.fine.flatten(2).transpose(1, 2),
+            fine_3d=pts.fine,
+            groups=pts.groups,
+            nodes=pts.nodes,
+            patch_rays=patch_rays,
+            patch_valid=patch_valid,
+            centres=centres,
+            fine_shape=(hf, wf),
+            grid=_fine_grid(image.shape[-2], image.shape[-1], ImageEncoder.stride, image),
+        )
 
     def _correspondences(
         self,
-        e: dict[str, Any],
+        e: Encoding,
         patch_idx: torch.Tensor,
         node_idx: torch.Tensor,
         coarse_score: torch.Tensor,
     ) -> tuple[Correspondences, torch.Tensor, torch.Tensor]:
         cells = ImageEncoder.patch // ImageEncoder.stride
-        pixel_sets = patch_pixels(patch_idx, e["hf"], e["wf"], cells)
-        groups = e["groups"]
+        pixel_sets = patch_pixels(patch_idx, *e.fine_shape, cells)
+        groups = e.groups
         point_sets = torch.gather(groups, 1, node_idx[..., None].expand(-1, -1, groups.shape[-1]))
         corr = fine_match(
-            e["fine_raw_2d"],
-            e["fine_raw_3d"],
+            e.fine_2d,
+            e.fine_3d,
             pixel_sets,
             point_sets,
             coarse_score,
-            e["grid"],
+            e.grid,
             self.config.per_patch,
             self.config.temperature,
             centre=self.config.centre_features,
@@ -397,15 +447,15 @@ class ReferenceModel(nn.Module):
 
     def _offsets(
         self,
-        e: dict[str, Any],
+        e: Encoding,
         corr: Correspondences,
         points: torch.Tensor,
         K: torch.Tensor,
         valid: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         x = _gather(points, corr.point_idx)
-        f3 = _gather(e["fine_raw_3d"], corr.point_idx)
-        f2 = _gather(e["fine_raw_2d"], corr.pixel_idx)
+        f3 = _gather(e.fine_3d, corr.point_idx)
+        f2 = _gather(e.fine_2d, corr.pixel_idx)
         return x, self.dct(f3, f2, x, corr.pixels, K, valid=valid)
 
     # -- training -----------------------------------------------------------------------
@@ -439,10 +489,10 @@ class ReferenceModel(nn.Module):
         """
         cfg = self.config
         b = image.shape[0]
-        e = self._encode(image, points, K, depth, generator)
+        e = self.encode(image, points, K, depth, generator)
         gt = patch_overlaps(
             points,
-            e["groups"],
+            e.groups,
             depth,
             K,
             R_gt,
@@ -451,8 +501,8 @@ class ReferenceModel(nn.Module):
             patch=ImageEncoder.patch,
         )
         coarse = coarse_circle_loss(
-            e["c2"],
-            e["c3"],
+            e.coarse_2d,
+            e.coarse_3d,
             gt.overlap_2d,
             gt.overlap_3d,
             valid_2d=gt.pixel_valid,
@@ -464,20 +514,20 @@ class ReferenceModel(nn.Module):
         quality = torch.minimum(gt.overlap_2d, gt.overlap_3d).flatten(1)
         q, top = quality.topk(cfg.train_patches, dim=1)
         pair_valid = q > 0.1
-        nc = e["c3"].shape[1]
+        nc = e.coarse_3d.shape[1]
         patch_idx, node_idx = top // nc, top % nc
-        scores = dual_softmax(e["c2"] @ e["c3"].transpose(1, 2), cfg.temperature).flatten(1)
+        scores = dual_softmax(e.coarse_2d @ e.coarse_3d.transpose(1, 2), cfg.temperature).flatten(1)
         corr, pixel_sets, point_sets = self._correspondences(
             e, patch_idx, node_idx, torch.gather(scores, 1, top)
         )
         fine_depth = depth[:, 0, :: ImageEncoder.stride, :: ImageEncoder.stride].reshape(b, -1)
         kp, s, g = pixel_sets.shape[1], pixel_sets.shape[2], point_sets.shape[2]
-        c = e["f2"].shape[-1]
+        c = e.fine_2d.shape[-1]
         rep = lambda x: x.repeat_interleave(kp, dim=0)
         fine = fine_circle_loss(
-            set_features(e["fine_raw_2d"], pixel_sets, cfg.centre_features).reshape(b * kp, s, c),
-            set_features(e["fine_raw_3d"], point_sets, cfg.centre_features).reshape(b * kp, g, c),
-            e["grid"][pixel_sets].reshape(b * kp, s, 2),
+            set_features(e.fine_2d, pixel_sets, cfg.centre_features).reshape(b * kp, s, c),
+            set_features(e.fine_3d, point_sets, cfg.centre_features).reshape(b * kp, g, c),
+            e.grid[pixel_sets].reshape(b * kp, s, 2),
             torch.gather(fine_depth, 1, pixel_sets.reshape(b, -1)).reshape(b * kp, s),
             _gather(points, point_sets).reshape(b * kp, g, 3),
             rep(K),
@@ -615,30 +665,31 @@ class ReferenceModel(nn.Module):
             raise ValueError("pose_prior: needs a prior sigma > 0 (prior_sigma or the config's)")
         b = image.shape[0]
         lift_gen = torch.Generator(device=image.device).manual_seed(0)  # deterministic lifting
-        e = self._encode(image, points, K, depth, lift_gen)
-        sim = e["c2"] @ e["c3"].transpose(1, 2)
-        if e["patch_valid"] is not None:  # image patches without depth are never matched
-            sim = sim.masked_fill(~e["patch_valid"][..., None], -10.0)
+        e = self.encode(image, points, K, depth, lift_gen)
+        sim = e.coarse_2d @ e.coarse_3d.transpose(1, 2)
+        if e.patch_valid is not None:  # image patches without depth are never matched
+            sim = sim.masked_fill(~e.patch_valid[..., None], -10.0)
         if sigma > 0:
             if pose_prior is None:
                 eye = torch.eye(3, dtype=sim.dtype, device=sim.device)
                 pose_prior = (eye.expand(b, 3, 3), sim.new_zeros(b, 3))
-            prior = pose_prior_logits(e["patch_rays"], e["nodes"], *pose_prior, sigma)
+            prior = pose_prior_logits(e.patch_rays, e.nodes, *pose_prior, sigma)
             sim = sim + cfg.temperature * prior  # logits sim / T + log-prior
         scores = dual_softmax(sim, cfg.temperature).flatten(1)
-        nc = e["c3"].shape[1]
+        nc = e.coarse_3d.shape[1]
         num = min(cfg.test_patches, scores.shape[1])
         verified = None
         if patch_pairs is None and cfg.coarse_verify > 0 and verify is not False:
+            assert e.centres is not None  # coarse_verify > 0 needs an rgbd model
             verified = verify_patch_pairs(
                 scores.reshape(sim.shape),
-                e["centres"],
-                e["nodes"],
+                e.centres,
+                e.nodes,
                 num,
                 cfg.coarse_verify,
                 candidates=min(cfg.verify_candidates, scores.shape[1]),
                 num_hypotheses=cfg.verify_hypotheses,
-                patch_valid=e["patch_valid"],
+                patch_valid=e.patch_valid,
                 generator=generator,
             )
             patch_idx, node_idx = verified.patch_idx, verified.node_idx
@@ -675,4 +726,5 @@ class ReferenceModel(nn.Module):
             sol.converged,
             patch_idx,
             node_idx,
+            e.groups,
         )

@@ -554,6 +554,12 @@ def train(
     return last
 
 
+def _best_overlap(b: Any, groups: torch.Tensor) -> torch.Tensor:
+    """(B, P, N_c) the smaller of a patch pair's two ground-truth overlaps."""
+    gt = patch_overlaps(b.points, groups, b.depth, b.K, b.R, b.t)
+    return torch.minimum(gt.overlap_2d, gt.overlap_3d)
+
+
 def evaluate(
     model: ReferenceModel,
     data: PreparedPairs,
@@ -606,11 +612,10 @@ def evaluate(
             torch.device(device)
         )
         rgbd = model.config.image_input == "rgbd"
-        groups = model.point_encoder(b.points).groups
-        gt = patch_overlaps(b.points, groups, b.depth, b.K, b.R, b.t)
-        o = torch.minimum(gt.overlap_2d, gt.overlap_3d)
         pairs = None
-        if oracle_coarse:
+        if oracle_coarse:  # the ground-truth pairs of the encoder's (deterministic) nodes
+            groups = model.point_encoder(b.points).groups
+            o = _best_overlap(b, groups)
             top = o.flatten(1).topk(min(model.config.test_patches, o[0].numel()), dim=1).indices
             nc = groups.shape[1]
             pairs = (top // nc, top % nc)
@@ -625,6 +630,8 @@ def evaluate(
             patch_pairs=pairs,
             prior_sigma=prior_sigma,
         )
+        if not oracle_coarse:
+            o = _best_overlap(b, reg.groups)
         fine_depth = b.depth[:, 0, ::2, ::2]
         u = (reg.pixels[..., 0] / 2).round().long()
         v = (reg.pixels[..., 1] / 2).round().long()
