@@ -17,7 +17,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from .._checks import check_shape
-from ..camera import pixel_rays
+from ._geometry import gather, image_rays, ray_depth
 
 __all__ = [
     "ImageEncoder",
@@ -87,33 +87,6 @@ def farthest_point_sampling(points: torch.Tensor, num: int) -> torch.Tensor:
         idx[:, i] = nxt
         last = points[torch.arange(b, device=points.device), nxt]
     return idx
-
-
-def _ray_depth(points: torch.Tensor) -> torch.Tensor:
-    """``(..., 3)``: each point's ray ``(x/z, y/z)`` and depth ``z`` (clamped at 1 mm)."""
-    z = points[..., 2:].clamp_min(1e-3)
-    return torch.cat((points[..., :2] / z, z), dim=-1)
-
-
-def _gather(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
-    """``x`` (B, N, C) gathered at ``idx`` (B, ...) -> (B, ..., C)."""
-    b = x.shape[0]
-    flat = idx.reshape(b, -1)
-    out = torch.gather(x, 1, flat[..., None].expand(-1, -1, x.shape[-1]))
-    return out.reshape(*idx.shape, x.shape[-1])
-
-
-def _image_rays(h: int, w: int, K: torch.Tensor, like: torch.Tensor, cell: int) -> torch.Tensor:
-    """``(B, h/cell, w/cell, 2)`` normalised rays ``K^-1 (u, v, 1)`` of the centres of the
-    ``cell`` x ``cell`` pixel cells (``cell = 1``: of every pixel), skew honoured."""
-    off = (cell - 1) / 2
-    v, u = torch.meshgrid(
-        torch.arange(h // cell, dtype=like.dtype, device=like.device) * cell + off,
-        torch.arange(w // cell, dtype=like.dtype, device=like.device) * cell + off,
-        indexing="ij",
-    )
-    uv = torch.stack((u, v), dim=-1).expand(K.shape[0] if K.dim() == 3 else 1, -1, -1, -1)
-    return pixel_rays(uv, K)[..., :2]
 
 
 class _ResBlock(nn.Module):
@@ -208,7 +181,7 @@ class ImageEncoder(nn.Module):
         if h % self.patch or w % self.patch:
             raise ValueError(f"image: H and W must be multiples of {self.patch}, got {h}x{w}")
         Kb = K.expand(dims["B"], 3, 3) if K.dim() == 2 else K
-        rays = _image_rays(h, w, Kb, image, 1).permute(0, 3, 1, 2)
+        rays = image_rays(h, w, Kb, image, 1).permute(0, 3, 1, 2)
         parts = [(image - 0.5) * 2.0, rays]
         if self.depth_input:
             if depth is None:
@@ -247,8 +220,8 @@ class _LocalAggregation(nn.Module):
         centres: torch.Tensor,
         neighbours: torch.Tensor,
     ) -> torch.Tensor:
-        f = _gather(feats, neighbours)  # (B, M, k, C)
-        rel = (_gather(points, neighbours) - centres[:, :, None]) / self.radius
+        f = gather(feats, neighbours)  # (B, M, k, C)
+        rel = (gather(points, neighbours) - centres[:, :, None]) / self.radius
         return F.relu(self.norm(self.mlp(torch.cat((f, rel), dim=-1)).amax(dim=2)))
 
 
@@ -347,7 +320,7 @@ class PointEncoder(nn.Module):
         if self.absolute:
             # the point's own ray (x/z, y/z) and depth: clouds come in a camera-like frame,
             # so this is the geometric counterpart of the image encoder's ray channels
-            inp = torch.cat((points - centre, _ray_depth(points)), dim=-1)
+            inp = torch.cat((points - centre, ray_depth(points)), dim=-1)
         else:
             inp = points.new_ones(*points.shape[:-1], 1)
         f = F.relu(self.embed(inp))
@@ -355,7 +328,7 @@ class PointEncoder(nn.Module):
         f = f + self.fine1(f, points, points, nb)  # residual: keep each point's own feature
         f = f + self.fine2(f, points, points, nb)
         if nodes is None:
-            nodes = _gather(points, farthest_point_sampling(points, self.num_nodes))
+            nodes = gather(points, farthest_point_sampling(points, self.num_nodes))
         else:
             check_shape(nodes, "nodes", ("B", "Nc", 3), dims)
         if node_valid is not None:
@@ -377,5 +350,5 @@ class PointEncoder(nn.Module):
         if node_valid is not None:
             g = g * node_valid[..., None].to(g.dtype)
         nearest = knn(points, nodes, 1)[..., 0]
-        fine = self.fine_out(torch.cat((f, _gather(g, nearest)), dim=-1))
+        fine = self.fine_out(torch.cat((f, gather(g, nearest)), dim=-1))
         return PointFeatures(self.coarse_out(g), fine, nodes, groups)

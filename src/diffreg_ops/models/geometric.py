@@ -25,7 +25,7 @@ import torch
 from torch import nn
 
 from .._checks import check_shape
-from .encoders import _image_rays
+from ._geometry import image_rays
 
 __all__ = ["DistanceEmbedding", "lift_patches", "lift_pixels"]
 
@@ -34,7 +34,7 @@ def _camera_points(depth: torch.Tensor, K: torch.Tensor, cell: int) -> torch.Ten
     """``(B, H/cell, W/cell, 3)`` camera-frame points of the pixels sampled every ``cell``."""
     d = depth[:, 0, ::cell, ::cell]
     h, w = depth.shape[-2:]
-    rays = _image_rays(h, w, K, depth, 1)[:, ::cell, ::cell]
+    rays = image_rays(h, w, K, depth, 1)[:, ::cell, ::cell]
     return torch.cat((rays * d[..., None], d[..., None]), dim=-1)
 
 

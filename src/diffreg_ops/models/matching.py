@@ -23,7 +23,7 @@ import torch.nn.functional as F
 from .._checks import check_shape
 from ..camera import transform_points
 from ..data.clouds import nearest_pixel_visibility
-from .encoders import _gather, _ray_depth
+from ._geometry import fine_grid, gather, ray_depth
 
 __all__ = [
     "Correspondences",
@@ -104,7 +104,7 @@ def pose_prior_logits(
     check_shape(t, "t", ("B", 3), dims)
     if not sigma > 0:
         raise ValueError(f"sigma: expected > 0, got {sigma}")
-    node_rays = _ray_depth(transform_points(nodes, R, t))[..., :2]
+    node_rays = ray_depth(transform_points(nodes, R, t))[..., :2]
     return torch.cdist(patch_rays, node_rays).square() / (-2.0 * sigma * sigma)
 
 
@@ -125,16 +125,6 @@ class PatchOverlaps(NamedTuple):
     overlap_3d: torch.Tensor
     point_pixel: torch.Tensor
     pixel_valid: torch.Tensor
-
-
-def _fine_grid(h: int, w: int, stride: int, like: torch.Tensor) -> torch.Tensor:
-    """``(h/s * w/s, 2)`` pixel coordinates ``(u, v)`` of the fine features (row-major)."""
-    v, u = torch.meshgrid(
-        torch.arange(0, h, stride, dtype=like.dtype, device=like.device),
-        torch.arange(0, w, stride, dtype=like.dtype, device=like.device),
-        indexing="ij",
-    )
-    return torch.stack((u, v), dim=-1).reshape(-1, 2)
 
 
 def _patch_of_fine(hf: int, wf: int, cells: int, device: torch.device) -> torch.Tensor:
@@ -219,7 +209,7 @@ def patch_overlaps(
     # image side: fine pixels whose back-projection (ground-truth depth) lies in the node's
     # region (nearest node, and within ``radius`` of a point of the cloud)
     fine_depth = depth[:, 0, ::stride, ::stride][:, :hf, :wf].reshape(b, -1)
-    grid = _fine_grid(h, w, stride, points)
+    grid = fine_grid(h, w, stride, points)
     rays = torch.cat(
         (
             (grid[None, :, 0] - K[:, None, 0, 2]) / K[:, None, 0, 0],
@@ -323,7 +313,7 @@ def set_features(feats: torch.Tensor, sets: torch.Tensor, centre: bool = True) -
         >>> set_features(torch.randn(2, 10, 4), torch.randint(0, 10, (2, 3, 5))).shape
         torch.Size([2, 3, 5, 4])
     """
-    x = _gather(feats, sets)
+    x = gather(feats, sets)
     if centre:
         x = x - x.mean(dim=2, keepdim=True)
     return F.normalize(x, dim=-1)

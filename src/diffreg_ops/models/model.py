@@ -32,12 +32,12 @@ from ..losses import coarse_circle_loss, fine_circle_loss, offset_loss
 from ..pnp import Hessian, bpnp
 from ..ransac import pnp_ransac
 from ..render import render_depth
+from ._geometry import fine_grid, gather, image_rays, ray_depth
 from .attention import CoarseAttention
-from .encoders import ImageEncoder, PointEncoder, _gather, _image_rays, _ray_depth
+from .encoders import ImageEncoder, PointEncoder
 from .geometric import lift_patches, lift_pixels
 from .matching import (
     Correspondences,
-    _fine_grid,
     dual_softmax,
     fine_match,
     patch_overlaps,
@@ -388,7 +388,7 @@ class ReferenceModel(nn.Module):
         pts = self.point_encoder(points)
         hf, wf = img.fine.shape[-2:]
         c2, c3 = img.coarse.flatten(2).transpose(1, 2), pts.coarse
-        patch_rays = _image_rays(
+        patch_rays = image_rays(
             image.shape[-2], image.shape[-1], K, image, ImageEncoder.patch
         ).flatten(1, 2)
         patch_valid = centres = None
@@ -404,7 +404,7 @@ class ReferenceModel(nn.Module):
             if rgbd:
                 c2, c3 = self.coarse_attention(c2, centres, c3, pts.nodes, patch_valid)
             else:
-                c2, c3 = self.coarse_attention(c2, patch_rays, c3, _ray_depth(pts.nodes))
+                c2, c3 = self.coarse_attention(c2, patch_rays, c3, ray_depth(pts.nodes))
         if self.config.centre_features:
             c2, c3 = c2 - c2.mean(1, keepdim=True), c3 - c3.mean(1, keepdim=True)
         return Encoding(
@@ -418,7 +418,7 @@ class ReferenceModel(nn.Module):
             patch_valid=patch_valid,
             centres=centres,
             fine_shape=(hf, wf),
-            grid=_fine_grid(image.shape[-2], image.shape[-1], ImageEncoder.stride, image),
+            grid=fine_grid(image.shape[-2], image.shape[-1], ImageEncoder.stride, image),
         )
 
     def _correspondences(
@@ -453,9 +453,9 @@ class ReferenceModel(nn.Module):
         K: torch.Tensor,
         valid: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        x = _gather(points, corr.point_idx)
-        f3 = _gather(e.fine_3d, corr.point_idx)
-        f2 = _gather(e.fine_2d, corr.pixel_idx)
+        x = gather(points, corr.point_idx)
+        f3 = gather(e.fine_3d, corr.point_idx)
+        f2 = gather(e.fine_2d, corr.pixel_idx)
         return x, self.dct(f3, f2, x, corr.pixels, K, valid=valid)
 
     # -- training -----------------------------------------------------------------------
@@ -529,7 +529,7 @@ class ReferenceModel(nn.Module):
             set_features(e.fine_3d, point_sets, cfg.centre_features).reshape(b * kp, g, c),
             e.grid[pixel_sets].reshape(b * kp, s, 2),
             torch.gather(fine_depth, 1, pixel_sets.reshape(b, -1)).reshape(b * kp, s),
-            _gather(points, point_sets).reshape(b * kp, g, 3),
+            gather(points, point_sets).reshape(b * kp, g, 3),
             rep(K),
             rep(R_gt),
             rep(t_gt),
@@ -560,7 +560,7 @@ class ReferenceModel(nn.Module):
             offset = _per_sample_mean(off, corr_valid & (pix_depth > 0))
             x = x + offsets
         else:  # the no-DCT model: the matched points as they are, no offset loss
-            x, offset = _gather(points, corr.point_idx), zero
+            x, offset = gather(points, corr.point_idx), zero
         csd, converged = zero, image.new_ones(())
         if cfg.gamma > 0:
             csd, converged = self._csd_term(image, points, K, depth, x, corr, corr_valid, generator)
