@@ -34,11 +34,12 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from diffreg_ops.data import SampleBatch as Batch
 from diffreg_ops.losses import coarse_circle_loss
 from diffreg_ops.models.encoders import ImageEncoder
 from diffreg_ops.models.matching import PatchOverlaps, patch_overlaps
 from diffreg_ops.models.model import ReferenceModel
-from diffreg_ops.models.train import Batch, PreparedPairs, load_config, make_dataset
+from diffreg_ops.models.train import PreparedPairs, load_config, make_dataset
 
 
 def _block(c_in: int, c_out: int, stride: int = 1) -> nn.Sequential:

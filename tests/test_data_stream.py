@@ -7,9 +7,8 @@ import itertools
 import pytest
 import torch
 
-from diffreg_ops.data import SyntheticPairs, SyntheticStream, subsample_points
+from diffreg_ops.data import SyntheticPairs, SyntheticStream, collate_samples, subsample_points
 from diffreg_ops.models import DataConfig
-from diffreg_ops.models.train import collate_batch
 
 SMALL = {"height": 24, "width": 32}
 
@@ -59,7 +58,7 @@ def test_stream_never_renders_a_held_out_scene() -> None:
 def test_stream_in_dataloader_workers_gives_disjoint_scenes() -> None:
     stream = SyntheticStream(0, 1, num_points=40, shuffle_buffer=1, **SMALL)
     loader = torch.utils.data.DataLoader(
-        stream, batch_size=2, num_workers=2, collate_fn=collate_batch
+        stream, batch_size=2, num_workers=2, collate_fn=collate_samples
     )
     batches = list(itertools.islice(iter(loader), 4))
     scenes = [s for b in batches for s in b.scene]
@@ -68,6 +67,7 @@ def test_stream_in_dataloader_workers_gives_disjoint_scenes() -> None:
     first = [int(s.rsplit("-", 1)[1]) for s in batches[0].scene]
     assert all(i % 2 == 0 for i in first)
     assert batches[0].points.shape == (2, 40, 3) and batches[0].image.dtype == torch.float32
+    assert bool(batches[0].points_mask.all())  # subsampled clouds of one size: no padding
 
 
 def test_stream_rejects_bad_arguments() -> None:

@@ -27,7 +27,7 @@ from collections.abc import Iterator
 from dataclasses import asdict, dataclass, fields
 from importlib import resources
 from pathlib import Path
-from typing import Any, Literal, NamedTuple
+from typing import Any, Literal
 
 import torch
 
@@ -37,7 +37,14 @@ else:  # pragma: no cover
     import tomli as tomllib
 
 from .._checks import check_choice
-from ..data import MatrDataset, Sample, SyntheticPairs, SyntheticStream
+from ..data import (
+    MatrDataset,
+    Sample,
+    SampleBatch,
+    SyntheticPairs,
+    SyntheticStream,
+    collate_samples,
+)
 from ..metrics import (
     RegistrationEvaluator,
     inlier_ratio,
@@ -50,11 +57,9 @@ from .matching import patch_overlaps
 from .model import ModelConfig, ReferenceModel
 
 __all__ = [
-    "Batch",
     "DataConfig",
     "PreparedPairs",
     "TrainConfig",
-    "collate_batch",
     "evaluate",
     "evaluate_command",
     "load_checkpoint",
@@ -200,30 +205,6 @@ def load_config(path: str | Path) -> tuple[ModelConfig, DataConfig, TrainConfig]
     )
 
 
-class Batch(NamedTuple):
-    """A collated batch of :class:`PreparedPairs` items (clouds of equal size)."""
-
-    image: torch.Tensor
-    points: torch.Tensor
-    K: torch.Tensor
-    depth: torch.Tensor
-    R: torch.Tensor
-    t: torch.Tensor
-    scene: tuple[str, ...]
-
-    def to(self, device: torch.device) -> Batch:
-        """The batch on ``device``."""
-        return Batch(
-            self.image.to(device),
-            self.points.to(device),
-            self.K.to(device),
-            self.depth.to(device),
-            self.R.to(device),
-            self.t.to(device),
-            self.scene,
-        )
-
-
 class PreparedPairs(torch.utils.data.Dataset[Sample]):
     """Pairs whose clouds are subsampled to ``num_points``, deterministically per index.
 
@@ -257,28 +238,30 @@ class PreparedPairs(torch.utils.data.Dataset[Sample]):
             self._cache[index] = s._replace(points=s.points[idx].float())
         return self._cache[index]
 
-    def batch(self, indices: list[int]) -> Batch:
-        """Collate the items ``indices`` into a :class:`Batch`."""
-        return collate_batch([self[i] for i in indices])
+    def batch(self, indices: list[int]) -> SampleBatch:
+        """The items ``indices`` as a float32 :class:`~diffreg_ops.data.SampleBatch`."""
+        return _float32([self[i] for i in indices])
 
 
-def collate_batch(items: list[Sample]) -> Batch:
-    """Stack samples whose clouds have one size into a float32 :class:`Batch`."""
-    stack = lambda name: torch.stack([getattr(s, name).float() for s in items])
-    return Batch(
-        stack("image"),
-        stack("points"),
-        stack("K"),
-        stack("depth"),
-        stack("R"),
-        stack("t"),
-        tuple(s.scene for s in items),
+def _float32(items: list[Sample]) -> SampleBatch:
+    """Samples whose clouds have one size as a float32 :class:`~diffreg_ops.data.SampleBatch`."""
+    return collate_samples([_as_float32(s) for s in items])
+
+
+def _as_float32(s: Sample) -> Sample:
+    return s._replace(
+        image=s.image.float(),
+        depth=s.depth.float(),
+        points=s.points.float(),
+        K=s.K.float(),
+        R=s.R.float(),
+        t=s.t.float(),
     )
 
 
 def _stream_loader(
     data: DataConfig, batch_size: int, rank: int, world: int, start_step: int
-) -> Iterator[Batch]:
+) -> Iterator[SampleBatch]:
     """Batches of the training stream, resumed after ``start_step`` steps without repeats."""
     workers = max(data.workers, 1)
     # scenes each sub-stream has used by then, plus what its shuffle buffer held
@@ -299,7 +282,7 @@ def _stream_loader(
         stream,
         batch_size=batch_size,
         num_workers=data.workers,
-        collate_fn=collate_batch,
+        collate_fn=_float32,
         persistent_workers=data.workers > 0,
         prefetch_factor=4 if data.workers > 0 else None,
     )
