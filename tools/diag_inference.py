@@ -7,7 +7,7 @@ Choose settings on a validation folder, never on the held-out pairs::
 
     diffreg-ops make-data --out data/synthetic/val --scenes 10 --pairs-per-scene 4 \\
         --seed 3000 --split test
-    python benchmarks/diag_inference.py src/diffreg_ops/models/configs/reference.toml \\
+    python tools/diag_inference.py src/diffreg_ops/models/configs/reference.toml \\
         src/diffreg_ops/models/checkpoints/reference.pt --root data/synthetic/val \\
         --set coarse_verify=0 --set coarse_verify=0.3,verify_threshold=3
 """

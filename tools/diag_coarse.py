@@ -5,7 +5,7 @@ of its best ground-truth node among all nodes by coarse feature similarity (0 = 
 Prints the median rank and the shares ranked first and in the top 5, on every ``--every``-th
 held-out pair of the config.
 
-    python benchmarks/diag_coarse.py src/diffreg_ops/models/configs/reference.toml \\
+    python tools/diag_coarse.py src/diffreg_ops/models/configs/reference.toml \\
         src/diffreg_ops/models/checkpoints/reference.pt --every 5
 """
 
@@ -15,8 +15,8 @@ import argparse
 
 import torch
 
-from diffreg_ops.models import ReferenceModel, patch_overlaps
-from diffreg_ops.models.train import PreparedPairs, load_checkpoint, load_config, make_dataset
+from diffreg_ops.models import ReferenceModel, load_checkpoint, load_config, patch_overlaps
+from diffreg_ops.models.train import PreparedPairs, make_dataset
 
 
 def coarse_ranks(model: ReferenceModel, data: PreparedPairs, batch_size: int = 4) -> torch.Tensor:

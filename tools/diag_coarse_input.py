@@ -1,4 +1,4 @@
-"""Diagnostic for issue 8: what the coarse level can learn from which image input.
+"""What the coarse level can learn from which image input (a diagnostic, not a benchmark).
 
 Trains the reference model's coarse level alone (encoders, attention and the coarse circle
 loss; no fine level, DCT, BPnP or CSD) on the training pairs of a config, with one of
@@ -20,8 +20,8 @@ ground-truth node of each image patch (overlap > 0.2) ranks among the 256 nodes 
 similarity: the fraction ranked first, the median rank, the fraction in the top 5. The
 identity-pose ray prior scores 15.9 %, 6, 42.3 % on the held-out pairs (docs/models.rst).
 
-    python benchmarks/diag_coarse_input.py CONFIG --input image|depth|pred [--steps 750]
-                                          [--aux-depth W]
+    python tools/diag_coarse_input.py CONFIG --input image|depth|pred [--steps 750]
+                                     [--aux-depth W]
 """
 
 from __future__ import annotations
@@ -36,10 +36,15 @@ from torch import nn
 
 from diffreg_ops.data import SampleBatch as Batch
 from diffreg_ops.losses import coarse_circle_loss
-from diffreg_ops.models.encoders import ImageEncoder
-from diffreg_ops.models.matching import PatchOverlaps, patch_overlaps
-from diffreg_ops.models.model import ReferenceModel
-from diffreg_ops.models.train import PreparedPairs, load_config, make_dataset
+from diffreg_ops.models import (
+    Encoding,
+    ImageEncoder,
+    PatchOverlaps,
+    ReferenceModel,
+    load_config,
+    patch_overlaps,
+)
+from diffreg_ops.models.train import PreparedPairs, make_dataset
 
 
 def _block(c_in: int, c_out: int, stride: int = 1) -> nn.Sequential:
@@ -155,7 +160,7 @@ def main() -> None:
     params = list(model.parameters()) + (list(depth_head.parameters()) if a.aux_depth else [])
     opt = torch.optim.AdamW(params, lr=a.lr, weight_decay=1e-4)
 
-    def depth_loss(e: dict, b: Batch) -> torch.Tensor:
+    def depth_loss(e: Encoding, b: Batch) -> torch.Tensor:
         """L1 on log depth at the fine grid (ground truth: valid-pixel mean of each cell)."""
         s = ImageEncoder.stride
         valid = (b.depth > 0).to(b.depth.dtype)

@@ -5,7 +5,7 @@ prior pose is the ground truth moved by a fixed rotation angle (random axis) and
 translation length (random direction), and prints IR / FMR / RR for each error level, plus
 the identity prior (``--prior-sigma`` of ``diffreg-ops eval``) and no prior.
 
-    python benchmarks/diag_pose_prior.py src/diffreg_ops/models/configs/reference.toml \\
+    python tools/diag_pose_prior.py src/diffreg_ops/models/configs/reference.toml \\
         src/diffreg_ops/models/checkpoints/reference.pt
 """
 
@@ -18,14 +18,9 @@ from typing import Any
 import torch
 
 from diffreg_ops import axis_angle_to_matrix
-from diffreg_ops.models.train import (
-    Batch,
-    PreparedPairs,
-    evaluate,
-    load_checkpoint,
-    load_config,
-    make_dataset,
-)
+from diffreg_ops.data import SampleBatch
+from diffreg_ops.models import evaluate, load_checkpoint, load_config
+from diffreg_ops.models.train import PreparedPairs, make_dataset
 
 
 class _Perturbed:
@@ -38,7 +33,7 @@ class _Perturbed:
     def __len__(self) -> int:
         return len(self.data)
 
-    def batch(self, indices: list[int]) -> Batch:
+    def batch(self, indices: list[int]) -> SampleBatch:
         b = self.data.batch(indices)
         g = torch.Generator().manual_seed(indices[0])
         axis = torch.nn.functional.normalize(torch.randn(len(indices), 3, generator=g), dim=-1)

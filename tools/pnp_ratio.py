@@ -1,10 +1,10 @@
-"""Issue 3's speed target, measured robustly on a noisy machine.
+"""BPnP's speed target (forward+backward <= 0.5x OpenCV's forward), measured on a noisy host.
 
 ``bpnp`` forward+backward and the OpenCV loop's forward alternate, ``--calls`` calls each per
-round, for ``--rounds`` rounds, on the problem of ``bm_pnp.py`` (B=16, N=1000, float64 by
-default), timed with the process CPU clock, 1 torch thread and 1 OpenCV thread. The ratio of
-each round is taken, so that a burst of load hits both sides alike; the median and
-quartiles of the per-round ratios are printed (the target is a ratio <= 0.5), with the
+round, for ``--rounds`` rounds, on the problem of ``benchmarks/bm_pnp.py`` (B=16, N=1000,
+float64 by default), timed with the process CPU clock, 1 torch thread and 1 OpenCV thread.
+The ratio of each round is taken, so that a burst of load hits both sides alike; the median
+and quartiles of the per-round ratios are printed (the target is a ratio <= 0.5), with the
 minor page faults per call of each side.
 
 The process state matters under glibc's malloc. ``--process pipeline`` (default) first
@@ -22,8 +22,8 @@ of the OpenCV loop (an A/B of a change: ``git archive REV src | tar -x -C /tmp/o
 the same gradients, and flipping the order of the two sides every round; the ratio printed is
 then this tree's time over that tree's.
 
-    python benchmarks/pnp_ratio.py [--B 16] [--N 1000] [--rounds 150] [--seed 0]
-                                   [--process pipeline|bare] [--against SRC]
+    python tools/pnp_ratio.py [--B 16] [--N 1000] [--rounds 150] [--seed 0]
+                              [--process pipeline|bare] [--against SRC]
 """
 
 from __future__ import annotations
@@ -41,9 +41,16 @@ from types import ModuleType
 import cv2
 import numpy as np
 import torch
-from bm_pnp import make_problem, opencv_loop
 
 import diffreg_ops as dro
+
+
+def _bm_pnp() -> ModuleType:
+    """``benchmarks/bm_pnp.py`` (its problem and its OpenCV loop), from any working folder."""
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "benchmarks"))
+    import bm_pnp  # it imports the benchmarks' _harness, beside it
+
+    return bm_pnp
 
 
 def _faults() -> int:
@@ -82,7 +89,8 @@ def main() -> None:
 
         with contextlib.redirect_stdout(io.StringIO()):
             run_demo(out=None)
-    x, uv, K, _, _ = make_problem(a.B, a.N, torch.float64, seed=a.seed)
+    bm_pnp = _bm_pnp()
+    x, uv, K, _, _ = bm_pnp.make_problem(a.B, a.N, torch.float64, seed=a.seed)
 
     def fwd_bwd(bpnp: object) -> tuple[torch.Tensor | None, torch.Tensor | None]:
         xr, ur = x.clone().requires_grad_(), uv.clone().requires_grad_()
@@ -95,7 +103,7 @@ def main() -> None:
 
     def opencv() -> None:
         if other is None:
-            opencv_loop(x, uv, K)
+            bm_pnp.opencv_loop(x, uv, K)
         else:
             fwd_bwd(other.bpnp)
 
