@@ -1,8 +1,10 @@
-"""Test helpers: a gradcheck wrapper, comparison tolerances per dtype, exact ray casts."""
+"""Test helpers: a gradcheck wrapper, comparison tolerances per dtype, exact ray casts, the
+examples of the docs."""
 
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -34,3 +36,16 @@ def first_hit(scene: SyntheticScene, c: np.ndarray, d: np.ndarray) -> tuple[np.n
     n = scene.face_normals[f]
     s = np.einsum("ij,ij->i", n, scene.face_origins[f] - c) / np.einsum("ij,ij->i", n, d)
     return face, np.where(face >= 0, s, np.inf)
+
+
+def docs_example(page: str, section: str) -> str:
+    """The code of the first ``.. code-block:: python`` after ``section`` in ``docs/<page>``."""
+    text = (Path(__file__).parents[1] / "docs" / page).read_text()
+    after = text[text.index(section) :]
+    block = after[after.index(".. code-block:: python") :].splitlines()[2:]
+    code = []
+    for line in block:
+        if line.strip() and not line.startswith("    "):
+            break
+        code.append(line[4:])
+    return "\n".join(code)

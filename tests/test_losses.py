@@ -15,7 +15,7 @@ import diffreg_ops as dro
 from diffreg_ops import _circle_kernel as circle_kernel
 from diffreg_ops import losses as losses_module
 
-from .helpers import gradcheck
+from .helpers import docs_example, gradcheck
 
 DEFAULTS = {"pos_margin": 0.1, "neg_margin": 1.4, "pos_optimal": 0.1, "neg_optimal": 1.4}
 
@@ -998,15 +998,6 @@ def test_masking_errors() -> None:
 
 def test_docs_coming_from_example_runs(capsys: pytest.CaptureFixture[str]) -> None:
     """The runnable example of docs/losses.rst, "Coming from GeoTransformer / 2D3D-MATR"."""
-    from pathlib import Path
-
-    text = (Path(__file__).parents[1] / "docs" / "losses.rst").read_text()
-    section = text[text.index("Coming from GeoTransformer / 2D3D-MATR") :]
-    block = section[section.index(".. code-block:: python") :].splitlines()[2:]
-    code = []
-    for line in block:
-        if line.strip() and not line.startswith("    "):
-            break
-        code.append(line[4:])
-    exec(compile("\n".join(code), "docs/losses.rst", "exec"), {})
+    code = docs_example("losses.rst", "Coming from GeoTransformer / 2D3D-MATR")
+    exec(compile(code, "docs/losses.rst", "exec"), {})
     assert capsys.readouterr().out

@@ -1,6 +1,8 @@
 """Private building blocks of :mod:`diffreg_ops.densify`: banded morphology, a 5x5 median
 built from merge networks, a separable 5-tap blur and its adjoint.
 
+One piece (~770 lines): every filter runs on the same bands, buffers and value domains.
+
 Why it is written this way
 --------------------------
 Every filter is a selection (max, min, median) or a small linear filter, computed with

@@ -10,8 +10,7 @@ per solve, and elementwise ops write into them with ``out=``.
 All derivatives are taken in the camera-frame chart ``R <- Exp(dw) R, t <- Exp(dw) t + dt``
 (``xi = (dw, dt)``); :mod:`diffreg_ops._pnp_backward` differentiates the solution.
 
-One module of ~680 lines: the state layout, the linearisation's buffers and the loop that
-steps them are one design and read together.
+One piece (~680 lines): the state layout, the linearisation's buffers and the loop are one design.
 """
 
 from __future__ import annotations

@@ -29,13 +29,12 @@ loss values.
 The per-sample computation is in ``_circle_kernel``; :func:`~diffreg_ops.offset_loss`, which
 supervises the offsets of Deformable Correspondence Tuning, is in :mod:`diffreg_ops.dct`.
 
-One module of ~760 lines: the three circle losses, their shared checks and their modules
-read as one definition (most of the length is their documented options).
+One piece (~760 lines): one loss in three forms, sharing their checks, options and modules.
 """
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Any, ClassVar, Literal
 
 import torch
 import torch.nn.functional as F
@@ -568,17 +567,37 @@ def _correspondence_geometry(
     return d3, d2, has_depth, in_front
 
 
-class CircleLoss(nn.Module):
-    """Module form of :func:`circle_loss`, holding its options.
+class _LossModule(nn.Module):
+    """The module form of a loss function: its options are attributes (those named in
+    ``_OPTIONS``, then ``reduction`` and ``masking``), passed on to it as keywords."""
+
+    _OPTIONS: ClassVar[tuple[str, ...]]
+
+    def __init__(self, reduction: Reduction, masking: Masking) -> None:
+        super().__init__()
+        check_choice(reduction, "reduction", Reduction)
+        check_choice(masking, "masking", Masking)
+        self.reduction, self.masking = reduction, masking
+
+    def _options(self) -> dict[str, Any]:
+        options = {name: getattr(self, name) for name in self._OPTIONS}
+        return {**options, "reduction": self.reduction, "masking": self.masking}
+
+
+class CircleLoss(_LossModule):
+    r"""Module form of :func:`circle_loss`, holding its options.
 
     Args:
-        pos_margin: see :func:`circle_loss`.
-        neg_margin: see :func:`circle_loss`.
-        pos_optimal: see :func:`circle_loss`.
-        neg_optimal: see :func:`circle_loss`.
-        log_scale: see :func:`circle_loss`.
-        reduction: see :func:`circle_loss`.
-        masking: see :func:`circle_loss`.
+        pos_margin: :math:`\Delta_p`.
+        neg_margin: :math:`\Delta_n`.
+        pos_optimal: :math:`O_p`.
+        neg_optimal: :math:`O_n`.
+        log_scale: :math:`\gamma > 0` (checked when called).
+        reduction: ``"mean"``, ``"sum"`` or ``"none"``.
+        masking: ``"strict"`` or ``"shifted"``.
+
+    Raises:
+        ValueError: an unknown ``reduction`` or ``masking``.
 
     Example:
         >>> loss_fn = CircleLoss(log_scale=24.0)
@@ -586,6 +605,8 @@ class CircleLoss(nn.Module):
         >>> loss_fn(torch.rand(4, 4), pos, ~pos).shape
         torch.Size([])
     """
+
+    _OPTIONS = ("pos_margin", "neg_margin", "pos_optimal", "neg_optimal", "log_scale")
 
     def __init__(
         self,
@@ -597,12 +618,10 @@ class CircleLoss(nn.Module):
         reduction: Reduction = "mean",
         masking: Masking = "strict",
     ) -> None:
-        super().__init__()
-        check_choice(reduction, "reduction", Reduction)
-        check_choice(masking, "masking", Masking)
+        super().__init__(reduction, masking)
         self.pos_margin, self.neg_margin = pos_margin, neg_margin
         self.pos_optimal, self.neg_optimal = pos_optimal, neg_optimal
-        self.log_scale, self.reduction, self.masking = log_scale, reduction, masking
+        self.log_scale = log_scale
 
     def forward(
         self,
@@ -619,32 +638,33 @@ class CircleLoss(nn.Module):
             neg_mask,
             pos_scales=pos_scales,
             neg_scales=neg_scales,
-            pos_margin=self.pos_margin,
-            neg_margin=self.neg_margin,
-            pos_optimal=self.pos_optimal,
-            neg_optimal=self.neg_optimal,
-            log_scale=self.log_scale,
-            reduction=self.reduction,
-            masking=self.masking,
+            **self._options(),
         )
 
 
-class CoarseCircleLoss(nn.Module):
-    """Module form of :func:`coarse_circle_loss`, holding its options.
+class CoarseCircleLoss(_LossModule):
+    r"""Module form of :func:`coarse_circle_loss`, holding its options.
+
+    The margins and optima are :func:`coarse_circle_loss`'s defaults.
 
     Args:
-        pos_overlap: see :func:`coarse_circle_loss`.
-        neg_overlap: see :func:`coarse_circle_loss`.
-        pos_scale: see :func:`coarse_circle_loss`.
-        log_scale: see :func:`coarse_circle_loss`.
-        reduction: see :func:`coarse_circle_loss`.
-        masking: see :func:`coarse_circle_loss`.
+        pos_overlap: positive threshold on both overlaps (inclusive).
+        neg_overlap: negative threshold (exclusive).
+        pos_scale: ``"sqrt"``, ``"linear"`` or ``"none"``.
+        log_scale: :math:`\gamma` (40 in the paper).
+        reduction: as in :func:`circle_loss`.
+        masking: ``"strict"`` or ``"shifted"`` (2D3D-MATR's masks and loss).
+
+    Raises:
+        ValueError: an unknown ``pos_scale``, ``reduction`` or ``masking``.
 
     Example:
         >>> o = torch.eye(5, 4) * 0.9
         >>> CoarseCircleLoss()(torch.randn(5, 8), torch.randn(4, 8), o, o).shape
         torch.Size([])
     """
+
+    _OPTIONS = ("pos_overlap", "neg_overlap", "pos_scale", "log_scale")
 
     def __init__(
         self,
@@ -655,13 +675,10 @@ class CoarseCircleLoss(nn.Module):
         reduction: Reduction = "mean",
         masking: Masking = "strict",
     ) -> None:
-        super().__init__()
         check_choice(pos_scale, "pos_scale", PosScale)
-        check_choice(reduction, "reduction", Reduction)
-        check_choice(masking, "masking", Masking)
+        super().__init__(reduction, masking)
         self.pos_overlap, self.neg_overlap = pos_overlap, neg_overlap
-        self.pos_scale, self.log_scale, self.reduction = pos_scale, log_scale, reduction
-        self.masking = masking
+        self.pos_scale, self.log_scale = pos_scale, log_scale
 
     def forward(
         self,
@@ -673,40 +690,42 @@ class CoarseCircleLoss(nn.Module):
         valid_3d: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """See :func:`coarse_circle_loss`."""
-        return coarse_circle_loss(
-            feats_2d,
-            feats_3d,
-            overlap_2d,
-            overlap_3d,
-            valid_2d=valid_2d,
-            valid_3d=valid_3d,
-            pos_overlap=self.pos_overlap,
-            neg_overlap=self.neg_overlap,
-            pos_scale=self.pos_scale,
-            log_scale=self.log_scale,
-            reduction=self.reduction,
-            masking=self.masking,
-        )
+        inputs = (feats_2d, feats_3d, overlap_2d, overlap_3d)
+        return coarse_circle_loss(*inputs, valid_2d=valid_2d, valid_3d=valid_3d, **self._options())
 
 
-class FineCircleLoss(nn.Module):
-    """Module form of :func:`fine_circle_loss`, holding its options.
+class FineCircleLoss(_LossModule):
+    r"""Module form of :func:`fine_circle_loss`, holding its options.
+
+    The margins and optima are :func:`fine_circle_loss`'s defaults.
 
     Args:
-        pos_radius_3d: see :func:`fine_circle_loss`.
-        pos_radius_2d: see :func:`fine_circle_loss`.
-        neg_radius_3d: see :func:`fine_circle_loss`.
-        neg_radius_2d: see :func:`fine_circle_loss`.
-        squared: see :func:`fine_circle_loss`.
-        log_scale: see :func:`fine_circle_loss`.
-        reduction: see :func:`fine_circle_loss`.
-        masking: see :func:`fine_circle_loss`.
+        pos_radius_3d: metres (3.75 cm).
+        pos_radius_2d: pixels (8 px).
+        neg_radius_3d: metres (10 cm).
+        neg_radius_2d: pixels (12 px).
+        squared: the squared feature distance :math:`2 - 2\cos`.
+        log_scale: :math:`\gamma` (24 in the paper).
+        reduction: as in :func:`circle_loss`.
+        masking: ``"strict"`` or ``"shifted"``.
+
+    Raises:
+        ValueError: an unknown ``reduction`` or ``masking``.
 
     Example:
         >>> loss_fn = FineCircleLoss(squared=False)
         >>> loss_fn.squared
         False
     """
+
+    _OPTIONS = (
+        "pos_radius_3d",
+        "pos_radius_2d",
+        "neg_radius_3d",
+        "neg_radius_2d",
+        "squared",
+        "log_scale",
+    )
 
     def __init__(
         self,
@@ -719,13 +738,10 @@ class FineCircleLoss(nn.Module):
         reduction: Reduction = "mean",
         masking: Masking = "strict",
     ) -> None:
-        super().__init__()
-        check_choice(reduction, "reduction", Reduction)
-        check_choice(masking, "masking", Masking)
+        super().__init__(reduction, masking)
         self.pos_radius_3d, self.pos_radius_2d = pos_radius_3d, pos_radius_2d
         self.neg_radius_3d, self.neg_radius_2d = neg_radius_3d, neg_radius_2d
-        self.squared, self.log_scale, self.reduction = squared, log_scale, reduction
-        self.masking = masking
+        self.squared, self.log_scale = squared, log_scale
 
     def forward(
         self,
@@ -741,23 +757,5 @@ class FineCircleLoss(nn.Module):
         valid_3d: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """See :func:`fine_circle_loss`."""
-        return fine_circle_loss(
-            feats_2d,
-            feats_3d,
-            pixels,
-            pixel_depth,
-            points_3d,
-            K,
-            R_gt,
-            t_gt,
-            valid_2d=valid_2d,
-            valid_3d=valid_3d,
-            pos_radius_3d=self.pos_radius_3d,
-            pos_radius_2d=self.pos_radius_2d,
-            neg_radius_3d=self.neg_radius_3d,
-            neg_radius_2d=self.neg_radius_2d,
-            squared=self.squared,
-            log_scale=self.log_scale,
-            reduction=self.reduction,
-            masking=self.masking,
-        )
+        inputs = (feats_2d, feats_3d, pixels, pixel_depth, points_3d, K, R_gt, t_gt)
+        return fine_circle_loss(*inputs, valid_2d=valid_2d, valid_3d=valid_3d, **self._options())
