@@ -21,9 +21,9 @@ from diffreg_ops.models import (
     pose_prior_logits,
     set_features,
 )
+from diffreg_ops.models.evaluation import evaluate
 from diffreg_ops.models.train import (
     PreparedPairs,
-    evaluate,
     load_checkpoint,
     load_pretrained,
     save_checkpoint,

@@ -167,7 +167,7 @@ def _train(args: argparse.Namespace) -> int:
 
 
 def _eval(args: argparse.Namespace) -> int:
-    from .models.train import evaluate_command
+    from .models.evaluation import evaluate_command
 
     try:
         return evaluate_command(

@@ -14,6 +14,7 @@ from .encoders import (
     farthest_point_sampling,
     knn,
 )
+from .evaluation import evaluate
 from .geometric import DistanceEmbedding, lift_patches, lift_pixels
 from .matching import (
     Correspondences,
@@ -31,7 +32,6 @@ from .prior import StandInDepthPrior, load_diffusers_prior
 from .train import (
     DataConfig,
     TrainConfig,
-    evaluate,
     load_checkpoint,
     load_config,
     load_pretrained,

@@ -1,8 +1,8 @@
-"""Training and evaluation of the reference model: configs, data, DDP, checkpoints, metrics.
+"""Training of the reference model: configs, data, DDP, checkpoints.
 
-``diffreg-ops train CONFIG`` and ``diffreg-ops eval CONFIG CKPT`` call :func:`train` and
-:func:`evaluate`. A config is a TOML file with three tables, every hyper-parameter spelled
-out: ``[model]`` (:class:`~diffreg_ops.models.ModelConfig`), ``[data]``
+``diffreg-ops train CONFIG`` calls :func:`train` (``diffreg-ops eval``:
+:mod:`~diffreg_ops.models.evaluation`). A config is a TOML file with three tables, every
+hyper-parameter spelled out: ``[model]`` (:class:`~diffreg_ops.models.ModelConfig`), ``[data]``
 (:class:`DataConfig`) and ``[train]`` (:class:`TrainConfig`); see
 ``src/diffreg_ops/models/configs/``.
 
@@ -45,23 +45,12 @@ from ..data import (
     SyntheticStream,
     collate_samples,
 )
-from ..metrics import (
-    RegistrationEvaluator,
-    inlier_ratio,
-    patch_inlier_ratio,
-    registration_rmse,
-    relative_rotation_error,
-    relative_translation_error,
-)
-from .matching import patch_overlaps
 from .model import ModelConfig, ReferenceModel
 
 __all__ = [
     "DataConfig",
     "PreparedPairs",
     "TrainConfig",
-    "evaluate",
-    "evaluate_command",
     "load_checkpoint",
     "load_config",
     "load_pretrained",
@@ -326,7 +315,9 @@ def make_dataset(data: DataConfig, split: str) -> PreparedPairs:
     return PreparedPairs(base, data.num_points, seed=0 if split == "train" else 1)
 
 
-def _device(name: str) -> torch.device:
+def resolve_device(name: str) -> torch.device:
+    """The device of a ``[train] device`` value: ``"auto"`` (CUDA when available), ``"cpu"``
+    or ``"cuda"``."""
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     if name not in ("cpu", "cuda"):
@@ -433,7 +424,7 @@ def train(
     rank, world = _dist()
     if train_cfg.threads > 0:
         torch.set_num_threads(train_cfg.threads)
-    device = _device(train_cfg.device)
+    device = resolve_device(train_cfg.device)
     if device.type == "cuda" and world > 1:
         device = torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")))
         torch.cuda.set_device(device)
@@ -535,186 +526,3 @@ def train(
     if world > 1:
         torch.distributed.barrier()
     return last
-
-
-def _best_overlap(b: Any, groups: torch.Tensor) -> torch.Tensor:
-    """(B, P, N_c) the smaller of a patch pair's two ground-truth overlaps."""
-    gt = patch_overlaps(b.points, groups, b.depth, b.K, b.R, b.t)
-    return torch.minimum(gt.overlap_2d, gt.overlap_3d)
-
-
-def evaluate(
-    model: ReferenceModel,
-    data: PreparedPairs,
-    *,
-    batch_size: int = 4,
-    use_dct: bool | None = None,
-    verify: bool | None = None,
-    seed: int = 0,
-    progress: bool = True,
-    device: str | torch.device = "cpu",
-    oracle_coarse: bool = False,
-    prior_sigma: float | None = None,
-    protocol: Literal["diffreg", "2d3dmatr"] = "diffreg",
-) -> RegistrationEvaluator:
-    """Register every pair of ``data`` and collect the paper's metrics per scene.
-
-    IR: share of correspondences within 5 cm (ground-truth depth at the pixel); FMR: IR >=
-    10 %; RR: RMSE of the cloud under the two poses < 10 cm; RRE / RTE over the registered
-    pairs; PIR: share of matched patch pairs with ground-truth overlap >= 0.3.
-
-    Args:
-        model: the model.
-        data: held-out pairs.
-        batch_size: pairs per forward pass.
-        use_dct: override ``model.config.use_dct``.
-        verify: ``False`` turns the geometric verification of the coarse matches off.
-        seed: RANSAC seed.
-        progress: show a tqdm bar.
-        device: where to run.
-        oracle_coarse: replace the predicted patch pairs by the ``test_patches`` best
-            ground-truth pairs (largest smaller-side overlap): a diagnostic that measures
-            everything after the coarse level on its own.
-        prior_sigma: override ``model.config.coarse_prior_sigma`` (the identity-pose
-            prior on the coarse scores; 0: none).
-        protocol: ``"diffreg"`` (our metric definitions) or ``"2d3dmatr"`` (2D3D-MATR's
-            ``eval.py``: see :class:`~diffreg_ops.metrics.EvaluationProtocol`).
-
-    Returns:
-        A filled :class:`~diffreg_ops.metrics.RegistrationEvaluator` (``.table()`` prints the
-        paper's table).
-    """
-    from tqdm import tqdm
-
-    model = model.to(device).eval()
-    ev = RegistrationEvaluator(protocol=protocol)
-    p = ev.protocol
-    gen = torch.Generator(device=device).manual_seed(seed)
-    for start in tqdm(range(0, len(data), batch_size), desc="eval", disable=not progress):
-        b = data.batch(list(range(start, min(start + batch_size, len(data))))).to(
-            torch.device(device)
-        )
-        rgbd = model.config.image_input == "rgbd"
-        pairs = None
-        if oracle_coarse:  # the ground-truth pairs of the encoder's (deterministic) nodes
-            groups = model.point_encoder(b.points).groups
-            o = _best_overlap(b, groups)
-            top = o.flatten(1).topk(min(model.config.test_patches, o[0].numel()), dim=1).indices
-            nc = groups.shape[1]
-            pairs = (top // nc, top % nc)
-        reg = model.register(
-            b.image,
-            b.points,
-            b.K,
-            b.depth if rgbd else None,
-            use_dct=use_dct,
-            verify=verify,
-            generator=gen,
-            patch_pairs=pairs,
-            prior_sigma=prior_sigma,
-        )
-        if not oracle_coarse:
-            o = _best_overlap(b, reg.groups)
-        fine_depth = b.depth[:, 0, ::2, ::2]
-        u = (reg.pixels[..., 0] / 2).round().long()
-        v = (reg.pixels[..., 1] / 2).round().long()
-        pix_depth = fine_depth[torch.arange(b.image.shape[0])[:, None], v, u]
-        ir = inlier_ratio(
-            reg.points_3d,
-            reg.pixels,
-            pix_depth,
-            b.K,
-            b.R,
-            b.t,
-            invalid_depth=p.invalid_depth,
-            depth_limit=p.depth_limit,
-        )
-        rmse = registration_rmse(b.points, reg.R, reg.t, b.R, b.t)
-        ov = o[torch.arange(o.shape[0])[:, None], reg.patch_idx, reg.node_idx]
-        pairs_idx = (reg.patch_idx, reg.node_idx) if p.pir_unique_pairs else None
-        pir = patch_inlier_ratio(ov, threshold=p.pir_threshold, pair_indices=pairs_idx)
-        rre = relative_rotation_error(reg.R, b.R, method=p.rre_method)
-        rte = relative_translation_error(reg.t, b.t)
-        for i, scene in enumerate(b.scene):
-            ev.add(
-                scene,
-                inlier_ratio=ir[i : i + 1],
-                rmse=rmse[i : i + 1],
-                rre=rre[i : i + 1],
-                rte=rte[i : i + 1],
-                patch_inlier_ratio=pir[i : i + 1],
-            )
-    return ev
-
-
-def evaluate_command(
-    config: str | Path,
-    checkpoint: str | Path,
-    use_dct: bool | None = None,
-    progress: bool = True,
-    out: Any = None,
-    verify: bool | None = None,
-    oracle_coarse: bool = False,
-    prior_sigma: float | None = None,
-    protocol: Literal["diffreg", "2d3dmatr"] = "diffreg",
-    test_root: str | None = None,
-) -> int:
-    """``diffreg-ops eval``: print the paper's table of a checkpoint on the held-out pairs.
-
-    Args:
-        config: TOML config (its ``[data]`` names the held-out pairs).
-        checkpoint: the checkpoint.
-        use_dct: ``False`` skips the DCT offsets; ``None``: the config's ``use_dct``.
-        verify: ``False`` skips the geometric verification of the coarse matches;
-            ``None``: the checkpoint's ``coarse_verify``.
-        progress: show a tqdm bar.
-        out: text stream (default stdout).
-        oracle_coarse: ground-truth patch pairs instead of the predicted ones (see
-            :func:`evaluate`).
-        prior_sigma: the identity-pose prior on the coarse scores; ``None``: the config's
-            ``coarse_prior_sigma`` (an inference switch, as ``use_dct``).
-        protocol: the metric definitions, ``"diffreg"`` or ``"2d3dmatr"`` (see
-            :func:`evaluate`).
-        test_root: a held-out folder (2D3D-MATR layout, split ``test_split``) in place of
-            the config's (e.g. a second held-out seed).
-
-    Returns:
-        0.
-
-    Raises:
-        FileNotFoundError: missing files.
-        ValueError: a bad config.
-    """
-    out = out or sys.stdout
-    model_cfg, data_cfg, train_cfg = load_config(config)
-    model, _ = load_checkpoint(checkpoint)
-    if use_dct is None:
-        use_dct = model_cfg.use_dct  # the config's inference switch (the no-DCT ablation)
-    if prior_sigma is None:
-        prior_sigma = model_cfg.coarse_prior_sigma
-    if test_root is not None:
-        data_cfg.test_root = test_root
-    data = make_dataset(data_cfg, "test")
-    t0 = time.perf_counter()
-    ev = evaluate(
-        model,
-        data,
-        batch_size=train_cfg.eval_batch_size,
-        use_dct=use_dct,
-        verify=verify,
-        progress=progress,
-        device=_device(train_cfg.device),
-        oracle_coarse=oracle_coarse,
-        prior_sigma=prior_sigma,
-        protocol=protocol,
-    )
-    s = ev.summary()
-    print(ev.table(), file=out)
-    print(
-        f"{s.num_pairs} pairs in {time.perf_counter() - t0:.1f} s: "
-        f"IR {100 * s.inlier_ratio:.1f} %, "
-        f"FMR {100 * s.feature_matching_recall:.1f} %, RR {100 * s.registration_recall:.1f} %, "
-        f"RRE {s.rre:.2f} deg, RTE {s.rte:.3f} m",
-        file=out,
-    )
-    return 0

@@ -1,0 +1,156 @@
+"""The reference model's hyper-parameters: :class:`ModelConfig` (the ``[model]`` table).
+
+Architecture, loss weights and the inference settings in one dataclass; a checkpoint stores
+it as a plain dict (:meth:`ModelConfig.to_dict`), so that a checkpoint loads with
+``torch.load(weights_only=True)``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, fields
+from typing import Any, Literal
+
+from .._checks import check_choice
+from ..pnp import Hessian
+
+__all__ = ["ModelConfig"]
+
+ImageInput = Literal["rgb", "rgbd"]
+GeometricEmbedding = Literal["distance", "offset"]
+
+
+@dataclass
+class ModelConfig:
+    """Every hyper-parameter of :class:`ReferenceModel` (the ``[model]`` table of a config).
+
+    Attributes:
+        image_input: what the image encoder sees: ``"rgb"``, or ``"rgbd"``: also the
+            image's own depth map (the pair's sensor depth, 0 = missing). With ``"rgbd"``
+            the image patches are lifted to 3-D, one point encoder with relative
+            coordinates only describes the lifted pixels around each image patch and the
+            cloud around each node (shared weights), and the coarse attention uses the
+            pose-invariant distance biases (:mod:`~diffreg_ops.models.geometric`).
+        geometric_embedding: ``"rgbd"`` only: ``"distance"`` (attention biases of the
+            pairwise distances, invariant to any rigid motion) or ``"offset"`` (also the
+            offset vectors: invariant to translations, tolerant of small rotations).
+        coarse_dim: channels of the patch features.
+        fine_dim: channels of the pixel / point features.
+        image_width: channels of the image encoder's first stage.
+        num_nodes: point patches per cloud.
+        group_size: points per point patch.
+        knn: neighbours of the point encoder's fine layers.
+        radius: metres, the point encoder's neighbourhood scale.
+        coarse_layers: rounds of self/cross attention between the patches
+            (:class:`~diffreg_ops.models.CoarseAttention`; 0: none).
+        coarse_heads: attention heads.
+        temperature: dual-softmax temperature (both levels).
+        train_patches: ground-truth patch pairs per sample during training.
+        test_patches: predicted patch pairs per sample at inference.
+        per_patch: correspondences per patch pair.
+        dct_hidden: hidden width of the DCT MLP.
+        use_dct: apply the DCT offsets: in training (offset loss, the CSD pose path) and
+            at inference (:meth:`ReferenceModel.register` can override it there).
+        coarse_prior_sigma: inference: ``sigma`` of the pose prior on the coarse scores
+            (:func:`~diffreg_ops.models.pose_prior_logits`, normalised-ray units), under
+            the identity pose unless :meth:`ReferenceModel.register` gets ``pose_prior``;
+            0: no prior.
+        coarse_verify: inference, ``rgbd`` only: metres, the threshold of the geometric
+            verification of the coarse matches
+            (:func:`~diffreg_ops.models.verify_patch_pairs`: the patch pairs that agree
+            with the rigid motion most candidates agree with, from the nodes to the lifted
+            patch centres, are matched first); 0: off.
+        verify_candidates: the best-scoring patch pairs that vote in the verification.
+        verify_hypotheses: RANSAC hypotheses of the verification.
+        verify_threshold: pixels: with the verification, PnP-RANSAC draws no hypotheses;
+            BPnP refines from the verified motion on the correspondences it reprojects
+            within this threshold (``pose_init`` of :func:`~diffreg_ops.pnp_ransac`).
+        hessian: ``"exact"`` or ``"gauss_newton"``, the BPnP backward.
+        ransac_threshold: pixels, RANSAC's inlier threshold at inference.
+        ransac_hypotheses: RANSAC hypotheses at inference.
+        train_hypotheses: RANSAC hypotheses of the training pose (the CSD path).
+        train_threshold: pixels, RANSAC's inlier threshold of the training pose.
+        pos_radius_3d: metres, fine circle loss.
+        neg_radius_3d: metres.
+        pos_radius_2d: pixels.
+        neg_radius_2d: pixels.
+        fine_squared: squared feature distance in the fine circle loss (2D3D-MATR's choice;
+            ``False``: unsquared, the scale the default margins were chosen for).
+        centre_features: centre features before normalising them: coarse features on the
+            mean of their image / cloud, fine features on the mean of their patch
+            (:func:`~diffreg_ops.models.set_features`), for matching and the losses.
+        coarse_pos_overlap: overlap (both sides) of a positive patch pair.
+        coarse_neg_overlap: overlap (both sides) below which a patch pair is negative.
+        alpha: weight of the metric (coarse + fine circle) loss.
+        beta: weight of the offset loss.
+        gamma: weight of the CSD loss (0 disables the whole pose / CSD path).
+        csd_t_range: CSD timestep range (fractions).
+        csd_grad_clip: clamp of the CSD gradient entries (0: none).
+    """
+
+    image_input: str = "rgb"
+    geometric_embedding: str = "distance"
+    coarse_dim: int = 64
+    fine_dim: int = 32
+    image_width: int = 24
+    num_nodes: int = 128
+    group_size: int = 16
+    knn: int = 16
+    radius: float = 0.1
+    coarse_layers: int = 2
+    coarse_heads: int = 4
+    temperature: float = 0.1
+    train_patches: int = 32
+    test_patches: int = 64
+    per_patch: int = 4
+    dct_hidden: int = 64
+    use_dct: bool = True
+    coarse_prior_sigma: float = 0.0
+    coarse_verify: float = 0.0
+    verify_candidates: int = 256
+    verify_hypotheses: int = 1024
+    verify_threshold: float = 4.0
+    hessian: str = "exact"
+    ransac_threshold: float = 3.0
+    ransac_hypotheses: int = 512
+    train_hypotheses: int = 128
+    train_threshold: float = 3.0
+    pos_radius_3d: float = 0.05
+    neg_radius_3d: float = 0.1
+    pos_radius_2d: float = 2.5
+    neg_radius_2d: float = 4.0
+    fine_squared: bool = False
+    centre_features: bool = True
+    coarse_pos_overlap: float = 0.2
+    coarse_neg_overlap: float = 0.05
+    alpha: float = 1.0
+    beta: float = 1.0
+    gamma: float = 0.1
+    csd_t_range: tuple[float, float] = (0.02, 0.5)
+    csd_grad_clip: float = 0.1
+
+    def __post_init__(self) -> None:
+        check_choice(self.image_input, "image_input", ImageInput)
+        check_choice(self.geometric_embedding, "geometric_embedding", GeometricEmbedding)
+        check_choice(self.hessian, "hessian", Hessian)
+        if not self.coarse_prior_sigma >= 0:
+            raise ValueError(f"coarse_prior_sigma: expected >= 0, got {self.coarse_prior_sigma!r}")
+        if not self.coarse_verify >= 0:
+            raise ValueError(f"coarse_verify: expected >= 0, got {self.coarse_verify!r}")
+        if self.coarse_verify > 0 and self.image_input != "rgbd":
+            raise ValueError("coarse_verify: needs image_input = 'rgbd' (lifted patch centres)")
+        self.csd_t_range = (float(self.csd_t_range[0]), float(self.csd_t_range[1]))
+
+    @classmethod
+    def from_dict(cls, values: dict[str, Any]) -> ModelConfig:
+        """A config from a mapping; unknown keys raise ValueError listing the valid ones."""
+        names = [f.name for f in fields(cls)]
+        unknown = sorted(set(values) - set(names))
+        if unknown:
+            raise ValueError(f"model config: unknown keys {unknown}; valid: {names}")
+        return cls(**values)
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain values (checkpoint-safe)."""
+        d = asdict(self)
+        d["csd_t_range"] = list(self.csd_t_range)
+        return d
