@@ -117,6 +117,31 @@ def test_train_resumes_and_eval_prints_the_table(
         assert row in out
 
 
+def test_eval_runs_the_checkpoint_with_the_configs_inference_settings(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import diffreg_ops.models.evaluation as evaluation
+    from diffreg_ops.models import ModelConfig, ReferenceModel, save_checkpoint
+    from diffreg_ops.models.config import INFERENCE_KEYS
+
+    cfg = _config(tmp_path, "inf")
+    trained = ModelConfig.from_dict(load_config(cfg)[0].to_dict() | {"test_patches": 4})
+    ckpt = save_checkpoint(tmp_path / "m.pt", ReferenceModel(trained), step=1)
+    seen = []
+    original = evaluation.evaluate
+
+    def spy(model, *args, **kwargs):  # type: ignore[no-untyped-def]
+        seen.append(model.config)
+        return original(model, *args, **kwargs)
+
+    monkeypatch.setattr(evaluation, "evaluate", spy)
+    assert main(["eval", str(cfg), str(ckpt), "--no-progress"]) == 0
+    used, written = seen[0], load_config(cfg)[0]
+    assert used.test_patches == written.test_patches == 8  # the config's, not the checkpoint's 4
+    assert all(getattr(used, k) == getattr(written, k) for k in INFERENCE_KEYS)
+    assert used.coarse_dim == trained.coarse_dim  # the architecture stays the checkpoint's
+
+
 def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))

@@ -13,7 +13,21 @@ from typing import Any, Literal
 from .._checks import check_choice
 from ..pnp import Hessian
 
-__all__ = ["ModelConfig"]
+__all__ = ["INFERENCE_KEYS", "ModelConfig"]
+
+#: The keys that only change how a trained model registers (``diffreg-ops eval`` takes
+#: them from its config, the architecture and weights from the checkpoint).
+INFERENCE_KEYS = (
+    "use_dct",
+    "coarse_prior_sigma",
+    "coarse_verify",
+    "verify_candidates",
+    "verify_hypotheses",
+    "verify_threshold",
+    "ransac_threshold",
+    "ransac_hypotheses",
+    "test_patches",
+)
 
 ImageInput = Literal["rgb", "rgbd"]
 GeometricEmbedding = Literal["distance", "offset"]

@@ -7,6 +7,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import sys
 import time
 from pathlib import Path
@@ -22,6 +23,7 @@ from ..metrics import (
     relative_rotation_error,
     relative_translation_error,
 )
+from .config import INFERENCE_KEYS
 from .matching import patch_overlaps
 from .model import ReferenceModel
 from .train import PreparedPairs, load_checkpoint, load_config, make_dataset, resolve_device
@@ -154,11 +156,13 @@ def evaluate_command(
     """``diffreg-ops eval``: print the paper's table of a checkpoint on the held-out pairs.
 
     Args:
-        config: TOML config (its ``[data]`` names the held-out pairs).
-        checkpoint: the checkpoint.
+        config: TOML config: its ``[data]`` names the held-out pairs, and its
+            ``[model]`` inference settings (``models.config.INFERENCE_KEYS``)
+            replace the checkpoint's.
+        checkpoint: the checkpoint (its architecture and weights).
         use_dct: ``False`` skips the DCT offsets; ``None``: the config's ``use_dct``.
         verify: ``False`` skips the geometric verification of the coarse matches;
-            ``None``: the checkpoint's ``coarse_verify``.
+            ``None``: the config's ``coarse_verify``.
         progress: show a tqdm bar.
         out: text stream (default stdout).
         oracle_coarse: ground-truth patch pairs instead of the predicted ones (see
@@ -180,6 +184,10 @@ def evaluate_command(
     out = out or sys.stdout
     model_cfg, data_cfg, train_cfg = load_config(config)
     model, _ = load_checkpoint(checkpoint)
+    # the architecture is the checkpoint's; how it is run, the config's
+    model.config = dataclasses.replace(
+        model.config, **{k: getattr(model_cfg, k) for k in INFERENCE_KEYS}
+    )
     if use_dct is None:
         use_dct = model_cfg.use_dct  # the config's inference switch (the no-DCT ablation)
     if prior_sigma is None:
