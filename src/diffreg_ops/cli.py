@@ -166,6 +166,23 @@ def _train(args: argparse.Namespace) -> int:
     return 0
 
 
+def _train_prior(args: argparse.Namespace) -> int:
+    from .models.train_prior import load_prior_config, train_prior
+
+    try:
+        prior_cfg, data_cfg, train_cfg = load_prior_config(args.config)
+        if args.steps is not None:
+            train_cfg.steps = args.steps
+        if args.out_dir is not None:
+            train_cfg.out_dir = args.out_dir
+        folder = train_prior(prior_cfg, data_cfg, train_cfg, progress=not args.no_progress)
+    except (FileNotFoundError, ValueError, ImportError) as exc:
+        print(f"diffreg-ops train-prior: {exc}", file=sys.stderr)
+        return 2
+    print(f"prior: {folder}")
+    return 0
+
+
 def _eval(args: argparse.Namespace) -> int:
     from .models.evaluation import evaluate_command
 
@@ -255,6 +272,16 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--out-dir", default=None, help="override [train] out_dir")
     tr.add_argument("--no-progress", action="store_true", help="no progress bar")
     tr.set_defaults(func=_train)
+
+    tp = sub.add_parser(
+        "train-prior",
+        help="train the depth-conditioned diffusion prior of CSD from a TOML config",
+    )
+    tp.add_argument("config", help="TOML file with [prior], [data], [train] tables")
+    tp.add_argument("--steps", type=int, default=None, help="override [train] steps")
+    tp.add_argument("--out-dir", default=None, help="override [train] out_dir")
+    tp.add_argument("--no-progress", action="store_true", help="no progress bar")
+    tp.set_defaults(func=_train_prior)
 
     ev = sub.add_parser(
         "eval", help="evaluate a checkpoint on the config's held-out pairs (the paper's table)"

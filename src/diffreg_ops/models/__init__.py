@@ -16,6 +16,13 @@ from .encoders import (
 )
 from .evaluation import evaluate
 from .geometric import DistanceEmbedding, lift_patches, lift_pixels
+from .learned_prior import (
+    PixelLatents,
+    PriorConfig,
+    build_prior_modules,
+    load_trained_prior,
+    save_trained_prior,
+)
 from .matching import (
     Correspondences,
     PatchOverlaps,
@@ -38,6 +45,7 @@ from .train import (
     save_checkpoint,
     train,
 )
+from .train_prior import PriorTrainConfig, load_prior_config, train_prior
 from .verification import VerifiedPairs, kabsch, rigid_ransac, verify_patch_pairs
 
 __all__ = [
@@ -51,13 +59,17 @@ __all__ = [
     "ModelConfig",
     "ModelOutput",
     "PatchOverlaps",
+    "PixelLatents",
     "PointEncoder",
     "PointFeatures",
+    "PriorConfig",
+    "PriorTrainConfig",
     "ReferenceModel",
     "Registration",
     "StandInDepthPrior",
     "TrainConfig",
     "VerifiedPairs",
+    "build_prior_modules",
     "coarse_match",
     "dual_softmax",
     "evaluate",
@@ -71,12 +83,16 @@ __all__ = [
     "load_config",
     "load_diffusers_prior",
     "load_pretrained",
+    "load_prior_config",
+    "load_trained_prior",
     "patch_overlaps",
     "patch_pixels",
     "pose_prior_logits",
     "rigid_ransac",
     "save_checkpoint",
+    "save_trained_prior",
     "set_features",
     "train",
+    "train_prior",
     "verify_patch_pairs",
 ]
