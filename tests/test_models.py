@@ -8,6 +8,7 @@ from pathlib import Path
 import pytest
 import torch
 
+import diffreg_ops as dro
 from diffreg_ops import ShapeError
 from diffreg_ops.data import SyntheticPairs
 from diffreg_ops.models import (
@@ -168,6 +169,31 @@ def test_csd_alone_reaches_every_encoder_parameter(
             assert p.grad is not None, name
             assert torch.isfinite(p.grad).all(), name
             assert p.grad.abs().sum() > 0, name
+
+
+def test_csd_uses_the_learned_prior_on_the_image_latents(
+    csd_grads: tuple[ReferenceModel, torch.Tensor],
+) -> None:
+    model, _ = csd_grads
+    assert model.config.csd_prior == "learned"
+    (csd,) = model._csd
+    assert isinstance(csd.noise_predictor, dro.DiffusersControlNetPrior)
+    image = _batch().image
+    latents = model._latent_fn(image, None)  # the image's own, the depth is not used
+    torch.testing.assert_close(latents, 2 * torch.nn.functional.avg_pool2d(image, 4) - 1)
+
+
+def test_standin_prior_is_a_choice_and_inference_builds_no_prior() -> None:
+    torch.manual_seed(0)
+    options = {**TINY, "per_patch": 4, "train_hypotheses": 64}
+    model = ReferenceModel(ModelConfig(**options, gamma=1.0, csd_prior="standin"))
+    b = _batch()
+    model.eval().register(b.image, b.points, b.K)
+    assert model._csd == []  # registration never touches the prior
+    model.train()(b.image, b.points, b.K, b.depth, b.R, b.t)
+    assert isinstance(model._csd[0].noise_predictor, StandInDepthPrior)
+    with pytest.raises(ValueError, match="csd_prior"):
+        ModelConfig(csd_prior="sd15")
 
 
 def test_loss_decreases_over_a_short_run() -> None:

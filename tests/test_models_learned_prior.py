@@ -92,6 +92,9 @@ def _saved_tiny(folder: Path) -> tuple[torch.nn.Module, torch.nn.Module, torch.T
 def test_config_checks_sizes_and_groups() -> None:
     with pytest.raises(ValueError, match="latent_size"):
         PriorConfig(image_size=(120, 160), latent_size=(32, 40))
+    with pytest.raises(ValueError, match="one factor"):
+        PriorConfig(image_size=(120, 160), latent_size=(30, 80))
+    assert PriorConfig().factor == 4
     with pytest.raises(ValueError, match="block_out_channels"):
         PriorConfig(block_out_channels=(12, 16), norm_num_groups=8)
     with pytest.raises(ValueError, match="attention_levels"):
@@ -104,13 +107,17 @@ def test_config_checks_sizes_and_groups() -> None:
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 def test_pixel_latents_are_area_means_in_minus_one_one(dtype: torch.dtype) -> None:
     image = torch.rand(2, 3, 24, 32, dtype=dtype)
-    z = PixelLatents((12, 16))(image)
+    z = PixelLatents(2)(image)
     assert z.shape == (2, 3, 12, 16) and z.dtype == dtype
     expected = 2 * image.reshape(2, 3, 12, 2, 16, 2).mean((3, 5)) - 1
     torch.testing.assert_close(z, expected)
     assert z.min() >= -1 and z.max() <= 1
     with pytest.raises(dro.ShapeError, match="image"):
-        PixelLatents((12, 16))(torch.rand(2, 1, 24, 32))
+        PixelLatents(2)(torch.rand(2, 1, 24, 32))
+    with pytest.raises(dro.ShapeError, match="multiple"):
+        PixelLatents(2)(torch.rand(2, 3, 25, 32))
+    with pytest.raises(ValueError, match="factor"):
+        PixelLatents(0)
 
 
 def test_save_and_load_roundtrip_offline_equals_the_training_forward(

@@ -30,6 +30,7 @@ INFERENCE_KEYS = (
 )
 
 ImageInput = Literal["rgb", "rgbd"]
+CSDPrior = Literal["learned", "standin"]
 GeometricEmbedding = Literal["distance", "offset"]
 
 
@@ -97,6 +98,11 @@ class ModelConfig:
         alpha: weight of the metric (coarse + fine circle) loss.
         beta: weight of the offset loss.
         gamma: weight of the CSD loss (0 disables the whole pose / CSD path).
+        csd_prior: the CSD term's prior: ``"learned"`` (the diffusion prior shipped in the
+            package, :func:`~diffreg_ops.models.load_trained_prior`, on the image's own
+            latents; needs diffusers) or ``"standin"``
+            (:class:`~diffreg_ops.models.StandInDepthPrior`, a test double whose latents
+            are made from the ground-truth depth). Training only.
         csd_t_range: CSD timestep range (fractions).
         csd_grad_clip: clamp of the CSD gradient entries (0: none).
     """
@@ -139,6 +145,7 @@ class ModelConfig:
     alpha: float = 1.0
     beta: float = 1.0
     gamma: float = 0.1
+    csd_prior: str = "learned"
     csd_t_range: tuple[float, float] = (0.02, 0.5)
     csd_grad_clip: float = 0.1
 
@@ -146,6 +153,7 @@ class ModelConfig:
         check_choice(self.image_input, "image_input", ImageInput)
         check_choice(self.geometric_embedding, "geometric_embedding", GeometricEmbedding)
         check_choice(self.hessian, "hessian", Hessian)
+        check_choice(self.csd_prior, "csd_prior", CSDPrior)
         if not self.coarse_prior_sigma >= 0:
             raise ValueError(f"coarse_prior_sigma: expected >= 0, got {self.coarse_prior_sigma!r}")
         if not self.coarse_verify >= 0:

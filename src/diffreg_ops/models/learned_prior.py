@@ -28,7 +28,7 @@ from typing import Any
 import torch
 from torch import nn
 
-from .._checks import check_float, check_image_size, check_shape
+from .._checks import ShapeError, check_float, check_image_size, check_shape
 from ..csd_prior import DiffusersControlNetPrior, _require
 
 __all__ = [
@@ -49,7 +49,8 @@ class PriorConfig:
 
     Attributes:
         image_size: ``(H, W)`` of the data's images (what :class:`PixelLatents` takes).
-        latent_size: ``(h, w)`` the prior works at; each divides the matching image size.
+        latent_size: ``(h, w)`` the prior works at: the image size divided by one integer
+            factor (:attr:`factor`).
         block_out_channels: channels of the UNet's levels (and the ControlNet's).
         layers_per_block: resnet layers per level.
         attention_levels: how many of the deepest levels use (self + cross) attention.
@@ -81,9 +82,11 @@ class PriorConfig:
     def __post_init__(self) -> None:
         self.image_size = check_image_size(self.image_size, "image_size")
         self.latent_size = check_image_size(self.latent_size, "latent_size")
-        if any(s % h for s, h in zip(self.image_size, self.latent_size, strict=True)):
+        (H, W), (h, w) = self.image_size, self.latent_size
+        if H % h or W % w or H // h != W // w:
             raise ValueError(
-                f"latent_size: {self.latent_size} must divide image_size {self.image_size}"
+                f"latent_size: {self.latent_size} must divide image_size {self.image_size} "
+                "by one factor along both axes"
             )
         self.block_out_channels = tuple(int(c) for c in self.block_out_channels)
         if not self.block_out_channels or any(
@@ -100,6 +103,11 @@ class PriorConfig:
             )
         if min(self.layers_per_block, self.embed_dim, self.embed_tokens) < 1:
             raise ValueError("layers_per_block, embed_dim, embed_tokens: expected >= 1")
+
+    @property
+    def factor(self) -> int:
+        """Image pixels per latent pixel along each axis."""
+        return self.image_size[0] // self.latent_size[0]
 
     @classmethod
     def from_dict(cls, values: dict[str, Any]) -> PriorConfig:
@@ -119,29 +127,42 @@ class PriorConfig:
 
 
 class PixelLatents(nn.Module):
-    """The prior's "encoder": images area-averaged to the latent size, mapped to [-1, 1].
+    """The prior's "encoder": images area-averaged by ``factor``, mapped to ``[-1, 1]``.
+
+    At the data's resolution (``PriorConfig.image_size``) the latents have the prior's
+    ``latent_size``; other sizes (multiples of ``factor``) scale with the image.
 
     Args:
-        latent_size: ``(h, w)``.
+        factor: image pixels per latent pixel, along each axis.
+
+    Raises:
+        ValueError: ``factor < 1``.
 
     Example:
-        >>> PixelLatents((30, 40))(torch.rand(2, 3, 120, 160)).shape
+        >>> PixelLatents(4)(torch.rand(2, 3, 120, 160)).shape
         torch.Size([2, 3, 30, 40])
     """
 
-    def __init__(self, latent_size: tuple[int, int]) -> None:
+    def __init__(self, factor: int) -> None:
         super().__init__()
-        self.latent_size = check_image_size(latent_size, "latent_size")
+        if isinstance(factor, bool) or not isinstance(factor, int) or factor < 1:
+            raise ValueError(f"factor: expected an int >= 1, got {factor!r}")
+        self.factor = factor
 
     def forward(self, image: torch.Tensor) -> torch.Tensor:
-        """:math:`(B, 3, H, W)` RGB in ``[0, 1]`` -> :math:`(B, 3, h, w)` in ``[-1, 1]``."""
+        """:math:`(B, 3, H, W)` RGB in ``[0, 1]`` -> :math:`(B, 3, H / f, W / f)` in
+        ``[-1, 1]`` (``H`` and ``W`` multiples of ``f``)."""
         check_shape(image, "image", (None, 3, None, None))
         check_float(image, "image")
-        pooled = torch.nn.functional.adaptive_avg_pool2d(image, self.latent_size)
-        return 2.0 * pooled - 1.0
+        H, W = image.shape[-2:]
+        if H % self.factor or W % self.factor:
+            raise ShapeError(
+                f"image: size {H}x{W} is not a multiple of the latent factor {self.factor}"
+            )
+        return 2.0 * torch.nn.functional.avg_pool2d(image, self.factor) - 1.0
 
     def extra_repr(self) -> str:
-        return f"latent_size={self.latent_size}"
+        return f"factor={self.factor}"
 
 
 def build_prior_modules(config: PriorConfig) -> tuple[Any, Any, Any]:
@@ -246,10 +267,10 @@ def load_trained_prior(
         device: where to put it (default CPU).
 
     Returns:
-        ``(prior, to_latents, alphas_cumprod)``: the prior; ``to_latents(image)`` maps a
-        :math:`(B, 3, H, W)` image in ``[0, 1]`` at the data's resolution to the prior's
-        :math:`(B, 3, h, w)` latents; the :math:`(T,)` float32 schedule, for
-        :class:`~diffreg_ops.ControlSideScoreDistillation`.
+        ``(prior, to_latents, alphas_cumprod)``: the prior; ``to_latents``
+        (:class:`PixelLatents`) maps a :math:`(B, 3, H, W)` image in ``[0, 1]`` at the
+        data's resolution to the prior's :math:`(B, 3, h, w)` latents; the :math:`(T,)`
+        float32 schedule, for :class:`~diffreg_ops.ControlSideScoreDistillation`.
 
     Raises:
         ImportError: if diffusers is not installed.
@@ -282,4 +303,4 @@ def load_trained_prior(
     )
     dev = torch.device(device or "cpu")
     prior.to(dev)
-    return prior, PixelLatents(config.latent_size), prior.alphas_cumprod.to(dev)
+    return prior, PixelLatents(config.factor), prior.alphas_cumprod.to(dev)

@@ -35,6 +35,7 @@ from .attention import CoarseAttention
 from .config import ModelConfig
 from .encoders import ImageEncoder, PointEncoder
 from .geometric import lift_patches, lift_pixels
+from .learned_prior import load_trained_prior
 from .matching import (
     Correspondences,
     dual_softmax,
@@ -145,11 +146,13 @@ class ReferenceModel(nn.Module):
 
     Args:
         config: a :class:`ModelConfig` (default: its defaults).
-        prior: the CSD noise predictor and its ``alphas_cumprod``; ``None``: the offline
-            :class:`~diffreg_ops.models.StandInDepthPrior` (no image knowledge). A real
-            prior needs latents of the image instead of ``StandInDepthPrior.encode_depth``:
-            pass ``latent_fn(image, depth_gt) -> latents``.
-        latent_fn: see ``prior``.
+        prior: the CSD noise predictor and its ``alphas_cumprod``; ``None``: the one
+            ``config.csd_prior`` names, loaded when the CSD term first runs: the learned
+            prior shipped in the package (:func:`~diffreg_ops.models.load_trained_prior`,
+            needs diffusers) with the image's own latents, or the analytic
+            :class:`~diffreg_ops.models.StandInDepthPrior` (a test double: ground-truth
+            depth in CSD's clothes).
+        latent_fn: ``latent_fn(image, depth_gt) -> latents`` of a given ``prior``.
 
     Raises:
         ValueError: a bad config.
@@ -195,25 +198,35 @@ class ReferenceModel(nn.Module):
             offsets=cfg.geometric_embedding == "offset",
         )
         self.dct = DeformableCorrespondenceTuning(cfg.fine_dim, cfg.fine_dim, cfg.dct_hidden)
-        if prior is None:
-            standin = StandInDepthPrior()
-            noise_predictor: Any = standin
-            alphas = standin.alphas_cumprod
-            self._latent_fn = latent_fn or (lambda image, depth: standin.encode_depth(depth))
-        else:
-            noise_predictor, alphas = prior
-            if latent_fn is None:
-                raise ValueError("latent_fn: required with a custom prior")
-            self._latent_fn = latent_fn
-        # not a submodule: the prior's weights are never trained nor saved with the model
-        self._csd = [
-            ControlSideScoreDistillation(
-                noise_predictor,
-                alphas,
-                t_range=cfg.csd_t_range,
-                grad_clip=cfg.csd_grad_clip if cfg.csd_grad_clip > 0 else None,
+        if prior is not None and latent_fn is None:
+            raise ValueError("latent_fn: required with a custom prior")
+        self._prior, self._latent_fn = prior, latent_fn
+        # built on first use (training only), not a submodule: the prior's weights are never
+        # trained nor saved with the model, and inference never needs diffusers
+        self._csd: list[ControlSideScoreDistillation] = []
+
+    def _csd_op(self, device: torch.device) -> ControlSideScoreDistillation:
+        """The CSD module: the given prior, or the one ``config.csd_prior`` names."""
+        if not self._csd:
+            cfg = self.config
+            if self._prior is not None:
+                noise_predictor, alphas = self._prior
+            elif cfg.csd_prior == "learned":
+                noise_predictor, to_latents, alphas = load_trained_prior(device=device)
+                self._latent_fn = lambda image, depth: to_latents(image)
+            else:
+                standin = StandInDepthPrior()
+                noise_predictor, alphas = standin, standin.alphas_cumprod
+                self._latent_fn = lambda image, depth: standin.encode_depth(depth)
+            self._csd.append(
+                ControlSideScoreDistillation(
+                    noise_predictor,
+                    alphas,
+                    t_range=cfg.csd_t_range,
+                    grad_clip=cfg.csd_grad_clip if cfg.csd_grad_clip > 0 else None,
+                ).to(device)
             )
-        ]
+        return self._csd[0]
 
     # -- shared -------------------------------------------------------------------------
     def encode(
@@ -465,9 +478,10 @@ class ReferenceModel(nn.Module):
         R = torch.where(ok[:, None, None], sol.R, init.R.detach())
         t = torch.where(ok[:, None], sol.t, init.t.detach())
         rendered = render_depth(points, R, t, K, tuple(image.shape[-2:]), gradient="warp")
+        csd = self._csd_op(image.device)
         latents = self._latent_fn(image, depth).detach()
         mask = (rendered.detach() > 0) & ok[:, None, None, None]
-        out = self._csd[0](latents, rendered, mask=mask, generator=generator)
+        out = csd(latents, rendered, mask=mask, generator=generator)
         return out.loss / b, ok.to(x.dtype).mean()
 
     # -- inference ----------------------------------------------------------------------

@@ -155,7 +155,7 @@ def prior_examples(
     with torch.no_grad():
         depth = render_depth(points, R, t, K, tuple(image.shape[-2:]))
         control = depth_control_image(depth, size=config.latent_size)
-        latents = PixelLatents(config.latent_size)(image)
+        latents = PixelLatents(config.factor)(image)
     return latents, control
 
 

@@ -1,0 +1,281 @@
+"""Does the learned CSD prior say anything about a pose?  Ranking and descent, measured.
+
+On held-out pairs (never trained on), with the learned prior
+(:func:`diffreg_ops.models.load_trained_prior`) and the image's own latents:
+
+1. **Ranking.** The CSD residual norm (``CSDOutput.residual_norm``, mean of ``--draws``
+   draws of ``(t, eps)``; the same draws for every pose of a pair; over the whole image,
+   ``mask`` = 1) of the depth rendered under the true pose, against poses perturbed by
+   ``theta`` degrees about a random axis and ``4 theta`` cm along a random direction
+   (per pair; 5 deg goes with 20 cm). A pair is ranked right when the truth's norm is the
+   lower one.
+2. **Descent.** From a perturbation of ``--start-deg`` / ``--start-cm``, the pose is refined
+   by CSD alone (Adam on the six pose parameters, new ``(t, eps)`` at every step), the CSD
+   gradient reaching the pose through :func:`diffreg_ops.render_depth` with
+   ``gradient="warp"`` (all six DOF) or ``"z"`` (the release's z-buffer gradient).
+
+Writes a table to stdout, and with ``--png`` a plot of the ranking curve::
+
+    python tools/csd_signal.py --root data/synthetic/test --png docs/_static/csd_signal.png
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+from pathlib import Path
+from typing import Any
+
+import torch
+
+import diffreg_ops as dro
+from diffreg_ops.data import MatrDataset
+from diffreg_ops.metrics import relative_rotation_error, relative_translation_error
+from diffreg_ops.models import load_trained_prior
+from diffreg_ops.models.train import PreparedPairs, _float32
+
+LADDER = (0.5, 1.0, 2.0, 3.0, 5.0, 7.5, 10.0)  # degrees; translation 4 cm per degree
+
+
+def _unit(g: torch.Generator, n: int) -> torch.Tensor:
+    v = torch.randn(n, 3, generator=g)
+    return v / v.norm(dim=1, keepdim=True)
+
+
+def perturb(
+    R: torch.Tensor, t: torch.Tensor, deg: float, cm: float, axis: torch.Tensor, dirs: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Rotate the camera by ``deg`` about ``axis`` (left-multiplied) and shift ``t`` by
+    ``cm`` along ``dirs``: (B, 3, 3), (B, 3)."""
+    dR = dro.axis_angle_to_matrix(axis * math.radians(deg))
+    return dR @ R, t + dirs * cm / 100.0
+
+
+def residuals(
+    csd: Any, latents: torch.Tensor, depth: torch.Tensor, draws: int, seed: int
+) -> torch.Tensor:
+    """(B,) mean residual norm over ``draws`` draws, the same draws for the same seed."""
+    B = latents.shape[0]
+    z = latents.repeat_interleave(draws, 0)
+    d = depth.repeat_interleave(draws, 0)
+    out = csd(z, d, mask=torch.ones_like(d), generator=torch.Generator().manual_seed(seed))
+    return out.residual_norm.view(B, draws).mean(1)
+
+
+def ranking(
+    csd: Any, to_latents: Any, batch: Any, draws: int, seed: int, size: tuple[int, int]
+) -> torch.Tensor:
+    """(B, 1 + len(LADDER)) residuals: the truth, then each perturbation of the ladder."""
+    B = batch.image.shape[0]
+    g = torch.Generator().manual_seed(seed)
+    axis, dirs = _unit(g, B), _unit(g, B)
+    latents = to_latents(batch.image)
+    rows = []
+    for deg in (0.0, *LADDER):
+        R, t = perturb(batch.R, batch.t, deg, 4.0 * deg, axis, dirs)
+        depth = dro.render_depth(batch.points, R, t, batch.K, size)
+        rows.append(residuals(csd, latents, depth, draws, seed + 1))
+    return torch.stack(rows, 1)
+
+
+def denoising_loss(
+    csd: Any, latents: torch.Tensor, depth: torch.Tensor, generator: torch.Generator
+) -> torch.Tensor:
+    """The same residual as CSD, but its exact gradient: ``sum_b w(t) ||eps_hat - eps||^2 / 2``
+    back-propagated through the prior and the control image (no Jacobian skipped)."""
+    B = latents.shape[0]
+    T = csd.alphas_cumprod.shape[0]
+    lo, hi = (min(max(round(f * T), 0), T - 1) for f in csd.t_range)
+    t = torch.randint(lo, hi + 1, (B,), generator=generator)
+    eps = torch.randn(latents.shape, generator=generator, dtype=latents.dtype)
+    ab = csd.alphas_cumprod[t].view(B, 1, 1, 1)
+    z_t = ab.sqrt() * latents + (1 - ab).sqrt() * eps
+    control = dro.depth_control_image(depth, size=tuple(latents.shape[-2:]))
+    eps_hat = csd.noise_predictor(z_t, t, control)
+    return 0.5 * ((1 - ab) * (eps_hat - eps).square()).sum()
+
+
+def descent(
+    csd: Any,
+    to_latents: Any,
+    batch: Any,
+    *,
+    deg: float,
+    cm: float,
+    steps: int,
+    lr_rot: float,
+    lr_t: float,
+    gradient: str,
+    seed: int,
+    size: tuple[int, int],
+    exact: bool = False,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """RRE (deg) and RTE (m) before and after ``steps`` CSD steps: four (B,) tensors."""
+    B = batch.image.shape[0]
+    g = torch.Generator().manual_seed(seed)
+    R0, t0 = perturb(batch.R, batch.t, deg, cm, _unit(g, B), _unit(g, B))
+    w = torch.zeros(B, 3, requires_grad=True)
+    dt = torch.zeros(B, 3, requires_grad=True)
+    opt = torch.optim.Adam([{"params": [w], "lr": lr_rot}, {"params": [dt], "lr": lr_t}])
+    latents = to_latents(batch.image)
+    gen = torch.Generator().manual_seed(seed + 1)
+    for _ in range(steps):
+        R = dro.axis_angle_to_matrix(w) @ R0
+        depth = dro.render_depth(batch.points, R, t0 + dt, batch.K, size, gradient=gradient)
+        if exact:
+            loss = denoising_loss(csd, latents, depth, gen)
+        else:
+            loss = csd(latents, depth, generator=gen).loss
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    with torch.no_grad():
+        R1, t1 = dro.axis_angle_to_matrix(w) @ R0, t0 + dt
+
+    def err(R: torch.Tensor, t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return relative_rotation_error(R, batch.R), relative_translation_error(t, batch.t)
+
+    return (*err(R0, t0), *err(R1, t1))
+
+
+def plot(path: Path, ladder: tuple[float, ...], med: list[float], frac: list[float]) -> None:
+    """Two panels: median relative residual increase, and the fraction ranked right."""
+    from PIL import Image, ImageDraw
+
+    W, H, pad = 720, 300, 48
+    img = Image.new("RGB", (W, H), "white")
+    d = ImageDraw.Draw(img)
+    panels = (
+        ("median (r_pert / r_true - 1), %", [100 * m for m in med]),
+        ("pairs ranked right, %", [100 * f for f in frac]),
+    )
+    pw = (W - 3 * pad) // 2
+    for k, (title, ys) in enumerate(panels):
+        x0, y0, x1, y1 = pad + k * (pw + pad), pad, pad + k * (pw + pad) + pw, H - pad
+        d.rectangle((x0, y0, x1, y1), outline="black")
+        d.text((x0, 8), title, fill="black")
+        lo, hi = (0.0, 100.0) if k else (min(0.0, min(ys)), max(ys) * 1.1 or 1.0)
+        xs = [x0 + (x1 - x0) * (v / max(ladder)) for v in ladder]
+        pts = [(x, y1 - (y1 - y0) * (y - lo) / (hi - lo)) for x, y in zip(xs, ys, strict=True)]
+        d.line(pts, fill=(31, 119, 180), width=2)
+        for (x, y), v, y_val in zip(pts, ladder, ys, strict=True):
+            d.ellipse((x - 3, y - 3, x + 3, y + 3), fill=(31, 119, 180))
+            d.text((x - 8, y1 + 4), f"{v:g}", fill="black")
+            d.text((x + 4, y - 14), f"{y_val:.0f}", fill="gray")
+        d.text((x0, y1 + 20), "perturbation: deg (and 4 cm per deg)", fill="black")
+        d.text((x0 - 40, y0), f"{hi:.0f}", fill="black")
+        d.text((x0 - 40, y1 - 10), f"{lo:.0f}", fill="black")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    img.save(path)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--prior", default=None, help="prior folder (default: the shipped one)")
+    ap.add_argument("--root", default="data/synthetic/test", help="held-out folder")
+    ap.add_argument("--split", default="test")
+    ap.add_argument("--pairs", type=int, default=0, help="first N pairs (0: all)")
+    ap.add_argument("--batch", type=int, default=10)
+    ap.add_argument("--draws", type=int, default=16)
+    ap.add_argument("--t-range", type=float, nargs=2, default=(0.02, 0.5))
+    ap.add_argument("--weighting", default="sds")
+    ap.add_argument("--steps", type=int, default=100, help="descent steps (0: no descent)")
+    ap.add_argument("--start-deg", type=float, default=3.0)
+    ap.add_argument("--start-cm", type=float, default=10.0)
+    ap.add_argument("--lr-rot", type=float, default=2e-3, help="Adam lr, radians")
+    ap.add_argument("--lr-t", type=float, default=5e-3, help="Adam lr, metres")
+    ap.add_argument(
+        "--modes",
+        nargs="+",
+        default=["csd:warp", "csd:z", "exact:warp"],
+        help="descents: csd (the injected residual) or exact (the residual's true gradient, "
+        "through the prior), with render_depth's warp or z gradient",
+    )
+    ap.add_argument("--num-points", type=int, default=2048)
+    ap.add_argument("--png", default=None)
+    ap.add_argument("--json", default=None)
+    ap.add_argument("--threads", type=int, default=1)
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    prior, to_latents, alphas = load_trained_prior(args.prior)
+    csd = dro.ControlSideScoreDistillation(
+        prior, alphas, t_range=tuple(args.t_range), weighting=args.weighting
+    )
+    data = PreparedPairs(MatrDataset(args.root, args.split, image_scale=1.0), args.num_points, 1)
+    n = len(data) if args.pairs <= 0 else min(args.pairs, len(data))
+    batches = [
+        _float32([data[i] for i in range(s, min(s + args.batch, n))])
+        for s in range(0, n, args.batch)
+    ]
+    size = tuple(batches[0].image.shape[-2:])
+    print(f"{n} pairs of {args.root}; draws {args.draws}, t_range {tuple(args.t_range)}")
+
+    t0 = time.perf_counter()
+    res = torch.cat(
+        [ranking(csd, to_latents, b, args.draws, 17 * i, size) for i, b in enumerate(batches)]
+    )
+    rel = res[:, 1:] / res[:, :1] - 1
+    med = rel.median(0).values.tolist()
+    frac = (res[:, 1:] > res[:, :1]).float().mean(0).tolist()
+    print(f"ranking ({time.perf_counter() - t0:.0f} s):")
+    print(f"{'deg / cm':>10s} {'ranked right':>13s} {'median rel. increase':>21s}")
+    for v, f, m in zip(LADDER, frac, med, strict=True):
+        print(f"{v:5.1f}/{4 * v:<4.0f} {100 * f:12.1f}% {100 * m:20.2f}%")
+    report: dict[str, Any] = {
+        "pairs": n,
+        "draws": args.draws,
+        "t_range": list(args.t_range),
+        "ladder_deg": list(LADDER),
+        "ranked_right": frac,
+        "median_relative_increase": med,
+    }
+    if args.png:
+        plot(Path(args.png), LADDER, med, frac)
+
+    for mode in args.modes if args.steps > 0 else []:
+        kind, gradient = mode.split(":")
+        t0 = time.perf_counter()
+        errs = [
+            descent(
+                csd,
+                to_latents,
+                b,
+                deg=args.start_deg,
+                cm=args.start_cm,
+                steps=args.steps,
+                lr_rot=args.lr_rot,
+                lr_t=args.lr_t,
+                gradient=gradient,
+                seed=31 * i,
+                size=size,
+                exact=kind == "exact",
+            )
+            for i, b in enumerate(batches)
+        ]
+        rre0, rte0, rre1, rte1 = (torch.cat([e[k] for e in errs]) for k in range(4))
+        # pose error as one number: RRE in degrees + RTE in units of 4 cm per degree
+        before, after = rre0 + rte0 * 25.0, rre1 + rte1 * 25.0
+        better = (after < before).float().mean().item()
+        sec = time.perf_counter() - t0
+        print(
+            f"descent {mode}, {args.steps} steps ({sec:.0f} s): "
+            f"lowered the pose error on {100 * better:.1f}% of pairs; median RRE "
+            f"{rre0.median():.2f} -> {rre1.median():.2f} deg, RTE {100 * rte0.median():.1f} -> "
+            f"{100 * rte1.median():.1f} cm"
+        )
+        report[f"descent_{mode}"] = {
+            "steps": args.steps,
+            "lowered": better,
+            "rre_before": rre0.median().item(),
+            "rre_after": rre1.median().item(),
+            "rte_before": rte0.median().item(),
+            "rte_after": rte1.median().item(),
+        }
+    if args.json:
+        Path(args.json).write_text(json.dumps(report, indent=2) + "\n")
+
+
+if __name__ == "__main__":
+    main()
