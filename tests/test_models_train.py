@@ -14,6 +14,7 @@ import torch
 
 from diffreg_ops.cli import main
 from diffreg_ops.models.train import load_config
+from diffreg_ops.models.train_prior import load_prior_config
 
 CONFIG = """
 [model]
@@ -76,7 +77,12 @@ def test_shipped_configs_load() -> None:
     names = sorted(p.name for p in folder.glob("*.toml"))
     assert "reference.toml" in names and len(names) >= 4
     hessians = set()
+    prior, prior_data, prior_train = load_prior_config(folder / "prior.toml")
+    assert prior.image_size == (prior_data.height, prior_data.width)
+    assert prior_train.steps > 0 and prior_data.seed not in (1000, 2000, 3000)
     for p in folder.glob("*.toml"):
+        if p.name == "prior.toml":
+            continue
         model, data, train = load_config(p)
         hessians.add(model.hessian)
         assert train.steps > 0 and data.num_points > 0
