@@ -11,11 +11,11 @@ Each training example is one synthetic pair: the image's latents
 gives the prior, :func:`~diffreg_ops.depth_control_image` of
 :func:`~diffreg_ops.render_depth` of the pair's cloud under the true pose. The loss is the
 DDPM noise-prediction error :math:`\\|\\hat\\epsilon(z_t, t, c) - \\epsilon\\|^2`,
-:math:`t` uniform over the schedule. Rendering a scene costs more than a training step
-uses, so the examples pass through a replay buffer: every step ``fresh`` new pairs replace
-random slots of a buffer of ``buffer_size`` and the batch is drawn from the buffer (each
-draw gets new noise, a new timestep and a random mirror flip). The exported prior is the
-exponential moving average of the weights.
+:math:`t` uniform over the schedule, optionally min-SNR weighted. Rendering a scene costs
+more than a training step uses, so the examples pass through a replay buffer: every step
+``fresh`` new pairs replace random slots of a buffer of ``buffer_size`` and the batch is
+drawn from the buffer (each draw gets new noise, a new timestep and a random mirror flip).
+The exported prior is the exponential moving average of the weights.
 
 Resume: ``out_dir/last.pt`` holds the weights, their average, the optimiser and the step;
 the buffer is refilled from the stream (after the scenes already used) on resume.
@@ -62,6 +62,12 @@ class PriorTrainConfig:
         weight_decay: AdamW weight decay.
         grad_clip: gradient-norm clip (0: none).
         ema_decay: decay of the weights' moving average (the exported weights).
+        min_snr_gamma: the min-SNR loss weighting (Hang et al. 2023): each example's
+            noise error is weighted by :math:`\\min(\\mathrm{SNR}_t, \\gamma) /
+            \\mathrm{SNR}_t`, :math:`\\mathrm{SNR}_t = \\bar\\alpha_t / (1 - \\bar\\alpha_t)`,
+            so that the nearly clean timesteps (fine texture, which the depth cannot
+            predict) do not dominate the ones where the image's layout is decided (where
+            the depth control helps); 0: the plain noise error.
         seed: seed of initialisation and of every random draw.
         log_every: steps between log lines.
         ckpt_every: steps between checkpoints and exports (and at the end).
@@ -80,6 +86,7 @@ class PriorTrainConfig:
     weight_decay: float = 1e-4
     grad_clip: float = 1.0
     ema_decay: float = 0.999
+    min_snr_gamma: float = 0.0
     seed: int = 0
     log_every: int = 10
     ckpt_every: int = 100
@@ -96,6 +103,8 @@ class PriorTrainConfig:
                 f"[train] buffer_size: expected >= batch_size ({self.batch_size}), "
                 f"got {self.buffer_size}"
             )
+        if not self.min_snr_gamma >= 0.0:
+            raise ValueError(f"[train] min_snr_gamma: expected >= 0, got {self.min_snr_gamma}")
         if not 0.0 <= self.ema_decay < 1.0:
             raise ValueError(f"[train] ema_decay: expected in [0, 1), got {self.ema_decay}")
 
@@ -307,7 +316,11 @@ def train_prior(
         z_t = ab.sqrt() * z + (1 - ab).sqrt() * eps
         t0 = time.perf_counter()
         emb = embeds.expand(x.shape[0], -1, -1)
-        loss = (_predict(unet, controlnet, z_t, tt, emb, control) - eps).square().mean()
+        err = (_predict(unet, controlnet, z_t, tt, emb, control) - eps).square().mean((1, 2, 3))
+        if train_cfg.min_snr_gamma > 0:
+            snr = ab.flatten() / (1 - ab.flatten())
+            err = err * snr.clamp(max=train_cfg.min_snr_gamma) / snr
+        loss = err.mean()
         opt.zero_grad(set_to_none=True)
         loss.backward()
         if train_cfg.grad_clip > 0:
