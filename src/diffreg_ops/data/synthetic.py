@@ -83,30 +83,41 @@ def iter_pairs(
     max_tries: int = 40,
     dtype: torch.dtype = torch.float32,
 ) -> Iterator[Sample]:
-    """Generate image-cloud pairs of one scene, one at a time (see :func:`make_pairs`).
+    """Image-cloud pairs of one scene, one at a time, as the 2D3D-MATR preprocessing makes them.
+
+    A camera path of ``cloud_frames + 2 max_gap + 6 num_pairs`` frames is laid through the
+    room (:func:`camera_trajectory`). For each pair, a window of ``cloud_frames``
+    consecutive frames is fused into a cloud (:func:`fuse_depth_frames`, voxel
+    ``voxel_size``) and a query frame at most ``max_gap`` frames before or after the
+    window (never one of its frames) gives the image and its depth map; the pair is kept if
+    its overlap (:func:`image_cloud_overlap` with tolerance ``voxel_size``, computed on the
+    returned float values) is at least ``min_overlap``. Frames are rendered once and shared
+    between pairs. Depth noise and dropped pixels affect the fused clouds as well as the
+    query depth.
 
     Args:
         scene: the scene.
         num_pairs: number of pairs.
-        height: as in :func:`make_pairs`.
-        width: as in :func:`make_pairs`.
-        K: as in :func:`make_pairs`.
-        seed: as in :func:`make_pairs`.
-        cloud_frames: as in :func:`make_pairs`.
-        max_gap: as in :func:`make_pairs`.
-        step: as in :func:`make_pairs`.
-        min_overlap: as in :func:`make_pairs`.
-        voxel_size: as in :func:`make_pairs`.
-        noise: as in :func:`make_pairs`.
-        cloud_frame: as in :func:`make_pairs`.
-        backend: as in :func:`make_pairs`.
-        max_tries: as in :func:`make_pairs`.
-        dtype: as in :func:`make_pairs`.
+        height: image rows ``H`` (tested from 60 to 480).
+        width: image columns ``W`` (tested from 80 to 640).
+        K: :math:`(3, 3)` intrinsics (default :func:`default_intrinsics`).
+        seed: seed of the camera path, the pair choice and the noise.
+        cloud_frames: frames fused into each cloud.
+        max_gap: largest distance, in frames, between the window and the query frame.
+        step: camera travel between frames, in metres.
+        min_overlap: the overlap a pair must reach.
+        voxel_size: voxel size of the clouds and tolerance of the overlap, in metres.
+        noise: optional :class:`SensorNoise`.
+        cloud_frame: ``"camera"``: the cloud is expressed in the frame of the first
+            camera of its window (a fragment, as 7-Scenes); ``"world"``: in the room's frame.
+        backend: one of :data:`RAYCAST_BACKENDS`.
+        max_tries: candidate (window, query) draws per pair before giving up.
+        dtype: floating dtype of the samples.
 
     Yields:
-        :class:`~diffreg_ops.data.Sample` s (image :math:`(3, H, W)`, depth
-        :math:`(1, H, W)`, points :math:`(N, 3)`), each as soon as it is built; the
-        sequence equals :func:`make_pairs`'s list.
+        ``num_pairs`` :class:`~diffreg_ops.data.Sample` s (image :math:`(3, H, W)`, depth
+        :math:`(1, H, W)`, points :math:`(N, 3)` in the cloud frame, ``(R, t)`` the
+        cloud-to-camera pose), each as soon as it is built.
 
     Raises:
         ValueError: bad options (when iteration starts).
@@ -207,61 +218,24 @@ def iter_pairs(
             )
 
 
-def make_pairs(
-    scene: SyntheticScene,
-    num_pairs: int,
-    *,
-    height: int = 120,
-    width: int = 160,
-    K: torch.Tensor | None = None,
-    seed: int = 0,
-    cloud_frames: int = 5,
-    max_gap: int = 12,
-    step: float = 0.05,
-    min_overlap: float = 0.5,
-    voxel_size: float = 0.025,
-    noise: SensorNoise | None = None,
-    cloud_frame: str = "camera",
-    backend: str = "auto",
-    max_tries: int = 40,
-    dtype: torch.dtype = torch.float32,
-) -> list[Sample]:
-    """Image-cloud pairs of one scene, as the 2D3D-MATR preprocessing makes them.
-
-    A camera path of ``cloud_frames + 2 max_gap + 6 num_pairs`` frames is laid through the
-    room (:func:`camera_trajectory`). For each pair, a window of ``cloud_frames``
-    consecutive frames is fused into a cloud (:func:`fuse_depth_frames`, voxel
-    ``voxel_size``) and a query frame at most ``max_gap`` frames before or after the
-    window (never one of its frames) gives the image and its depth map; the pair is kept if
-    its overlap (:func:`image_cloud_overlap` with tolerance ``voxel_size``, computed on the
-    returned float values) is at least ``min_overlap``. Frames are rendered once and shared
-    between pairs. Depth noise and dropped pixels affect the fused clouds as well as the
-    query depth.
+def make_pairs(scene: SyntheticScene, num_pairs: int, **options: Any) -> list[Sample]:
+    """Image-cloud pairs of one scene, as a list: ``list(iter_pairs(scene, num_pairs,
+    **options))`` (:func:`iter_pairs` says what each option does).
 
     Args:
         scene: the scene.
         num_pairs: number of pairs.
-        height: image rows ``H`` (tested from 60 to 480).
-        width: image columns ``W`` (tested from 80 to 640).
-        K: :math:`(3, 3)` intrinsics (default :func:`default_intrinsics`).
-        seed: seed of the camera path, the pair choice and the noise.
-        cloud_frames: frames fused into each cloud.
-        max_gap: largest distance, in frames, between the window and the query frame.
-        step: camera travel between frames, in metres.
-        min_overlap: the overlap a pair must reach.
-        voxel_size: voxel size of the clouds and tolerance of the overlap, in metres.
-        noise: optional :class:`SensorNoise`.
-        cloud_frame: ``"camera"``: the cloud is expressed in the frame of the first
-            camera of its window (a fragment, as 7-Scenes); ``"world"``: in the room's frame.
-        backend: one of :data:`RAYCAST_BACKENDS`.
-        max_tries: candidate (window, query) draws per pair before giving up.
-        dtype: floating dtype of the samples.
+        **options: the keyword options of :func:`iter_pairs` (``height``, ``width``, ``K``,
+            ``seed``, ``cloud_frames``, ``max_gap``, ``step``, ``min_overlap``,
+            ``voxel_size``, ``noise``, ``cloud_frame``, ``backend``, ``max_tries``,
+            ``dtype``).
 
     Returns:
         ``num_pairs`` :class:`~diffreg_ops.data.Sample` s with ``points`` in the cloud frame
         and ``(R, t)`` the cloud-to-camera pose.
 
     Raises:
+        TypeError: an unknown option.
         ValueError: bad options.
         RuntimeError: if a pair with the required overlap is not found in ``max_tries``.
 
@@ -271,26 +245,7 @@ def make_pairs(
         >>> len(pairs), pairs[0].image.shape, pairs[0].points.shape[1]
         (2, torch.Size([3, 30, 40]), 3)
     """
-    return list(
-        iter_pairs(
-            scene,
-            num_pairs,
-            height=height,
-            width=width,
-            K=K,
-            seed=seed,
-            cloud_frames=cloud_frames,
-            max_gap=max_gap,
-            step=step,
-            min_overlap=min_overlap,
-            voxel_size=voxel_size,
-            noise=noise,
-            cloud_frame=cloud_frame,
-            backend=backend,
-            max_tries=max_tries,
-            dtype=dtype,
-        )
-    )
+    return list(iter_pairs(scene, num_pairs, **options))
 
 
 # The keyword options of make_pairs that SyntheticPairs and SyntheticStream pass through.
