@@ -7,6 +7,7 @@ loaded from the package, offline.
 from __future__ import annotations
 
 import json
+import math
 import socket
 from pathlib import Path
 
@@ -24,6 +25,10 @@ from diffreg_ops.models import (
     save_trained_prior,
 )
 from diffreg_ops.models.train_prior import _predict, prior_examples
+
+# the ranking test: the CSD t range of the measurement (docs/csd.rst) and its bar
+RANK_T_RANGE = (0.02, 0.5)
+RANK_MIN_RIGHT = 3
 
 TINY = PriorConfig(
     image_size=(24, 32),
@@ -221,3 +226,50 @@ def test_train_prior_cli_reports_bad_config(
 ) -> None:
     assert main(["train-prior", str(tmp_path / "missing.toml")]) == 2
     assert "train-prior" in capsys.readouterr().err
+
+
+def test_the_shipped_prior_loads_offline_and_is_small(no_network: None) -> None:
+    folder = Path(dro.models.__file__).parent / "checkpoints" / "prior"
+    size = sum(p.stat().st_size for p in folder.rglob("*") if p.is_file())
+    assert size <= 10 * 2**20
+    assert {p.name for p in folder.rglob("*.safetensors")} >= {
+        "diffusion_pytorch_model.safetensors",
+        "prompt_embeds.safetensors",
+    }
+    prior, to_latents, alphas = load_trained_prior()
+    assert isinstance(prior, dro.DiffusersControlNetPrior)
+    z = to_latents(torch.rand(2, 3, 120, 160))
+    assert z.shape == (2, 3, 30, 40) and z.dtype == torch.float32
+    control = dro.depth_control_image(torch.rand(2, 1, 120, 160) + 1, size=(30, 40))
+    with torch.no_grad():
+        eps = prior(z, torch.tensor([10, 900]), control)
+    assert eps.shape == z.shape and torch.isfinite(eps).all()
+    assert alphas.shape == (1000,) and torch.all(alphas[1:] < alphas[:-1])
+
+
+def test_the_shipped_prior_ranks_the_true_pose_first() -> None:
+    """The CSD residual (mean of 16 draws, the same draws for both poses, whole image) is
+    lower at the depth rendered under the true pose than under a 5 deg / 20 cm perturbation,
+    on pairs of a held-out seed (the CI-sized version of tools/csd_signal.py)."""
+    prior, to_latents, alphas = load_trained_prior()
+    csd = dro.ControlSideScoreDistillation(prior, alphas, t_range=RANK_T_RANGE)
+    pairs = [
+        p for s in (1000, 1001) for p in dro.data.make_pairs(dro.data.make_scene(s), 2, seed=s)
+    ]
+    g = torch.Generator().manual_seed(0)
+    right = 0
+    for p in pairs:
+        points = p.points[torch.randperm(p.points.shape[0], generator=g)[:2048]][None]
+        axis = torch.nn.functional.normalize(torch.randn(1, 3, generator=g), dim=1)
+        shift = torch.nn.functional.normalize(torch.randn(1, 3, generator=g), dim=1) * 0.2
+        R_pert = dro.axis_angle_to_matrix(axis * math.radians(5.0)) @ p.R[None]
+        norms = []
+        for R, t in ((p.R[None], p.t[None]), (R_pert, p.t[None] + shift)):
+            depth = dro.render_depth(points, R, t, p.K[None], (120, 160)).repeat(16, 1, 1, 1)
+            z = to_latents(p.image[None]).repeat(16, 1, 1, 1)
+            out = csd(
+                z, depth, mask=torch.ones_like(depth), generator=torch.Generator().manual_seed(1)
+            )
+            norms.append(out.residual_norm.mean())
+        right += int(norms[0] < norms[1])
+    assert right >= RANK_MIN_RIGHT, f"{right} of {len(pairs)} pairs ranked right"
