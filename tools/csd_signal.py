@@ -10,7 +10,8 @@ On held-out pairs (never trained on), with the learned prior
    (per pair; 5 deg goes with 20 cm). A pair is ranked right when the truth's norm is the
    lower one.
 2. **Descent.** From a perturbation of ``--start-deg`` / ``--start-cm``, the pose is refined
-   by CSD alone (Adam on the six pose parameters, new ``(t, eps)`` at every step), the CSD
+   by CSD alone (Adam on the six pose parameters, ``--step-draws`` new ``(t, eps)`` draws at
+   every step), the CSD
    gradient reaching the pose through :func:`diffreg_ops.render_depth` with
    ``gradient="warp"`` (all six DOF) or ``"z"`` (the release's z-buffer gradient).
 
@@ -111,6 +112,7 @@ def descent(
     seed: int,
     size: tuple[int, int],
     exact: bool = False,
+    draws: int = 1,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """RRE (deg) and RTE (m) before and after ``steps`` CSD steps: four (B,) tensors."""
     B = batch.image.shape[0]
@@ -119,11 +121,12 @@ def descent(
     w = torch.zeros(B, 3, requires_grad=True)
     dt = torch.zeros(B, 3, requires_grad=True)
     opt = torch.optim.Adam([{"params": [w], "lr": lr_rot}, {"params": [dt], "lr": lr_t}])
-    latents = to_latents(batch.image)
+    latents = to_latents(batch.image).repeat_interleave(draws, 0)
     gen = torch.Generator().manual_seed(seed + 1)
     for _ in range(steps):
         R = dro.axis_angle_to_matrix(w) @ R0
         depth = dro.render_depth(batch.points, R, t0 + dt, batch.K, size, gradient=gradient)
+        depth = depth.repeat_interleave(draws, 0)
         if exact:
             loss = denoising_loss(csd, latents, depth, gen)
         else:
@@ -182,6 +185,7 @@ def main() -> None:
     ap.add_argument("--t-range", type=float, nargs=2, default=(0.02, 0.5))
     ap.add_argument("--weighting", default="sds")
     ap.add_argument("--steps", type=int, default=100, help="descent steps (0: no descent)")
+    ap.add_argument("--step-draws", type=int, default=4, help="(t, eps) draws per step")
     ap.add_argument("--start-deg", type=float, default=3.0)
     ap.add_argument("--start-cm", type=float, default=10.0)
     ap.add_argument("--lr-rot", type=float, default=2e-3, help="Adam lr, radians")
@@ -251,6 +255,7 @@ def main() -> None:
                 seed=31 * i,
                 size=size,
                 exact=kind == "exact",
+                draws=args.step_draws,
             )
             for i, b in enumerate(batches)
         ]
@@ -267,6 +272,7 @@ def main() -> None:
         )
         report[f"descent_{mode}"] = {
             "steps": args.steps,
+            "step_draws": args.step_draws,
             "lowered": better,
             "rre_before": rre0.median().item(),
             "rre_after": rre1.median().item(),
