@@ -26,9 +26,10 @@ from diffreg_ops.models import (
 )
 from diffreg_ops.models.train_prior import _predict, prior_examples
 
-# the ranking test: the CSD t range of the measurement (docs/csd.rst) and its bar
+# the ranking test: the CSD t range of the measurement (docs/csd.rst: 73 % of 100 held-out
+# pairs ranked right at 5 deg / 20 cm) and its CI-sized bar
 RANK_T_RANGE = (0.02, 0.5)
-RANK_MIN_RIGHT = 3
+RANK_MIN_RIGHT = 6  # of 8; chance gives 4 (14 % odds of >= 6); 7 with the shipped prior
 
 TINY = PriorConfig(
     image_size=(24, 32),
@@ -254,7 +255,9 @@ def test_the_shipped_prior_ranks_the_true_pose_first() -> None:
     prior, to_latents, alphas = load_trained_prior()
     csd = dro.ControlSideScoreDistillation(prior, alphas, t_range=RANK_T_RANGE)
     pairs = [
-        p for s in (1000, 1001) for p in dro.data.make_pairs(dro.data.make_scene(s), 2, seed=s)
+        p
+        for s in (1000, 1001, 1002, 1003)
+        for p in dro.data.make_pairs(dro.data.make_scene(s), 2, seed=s)
     ]
     g = torch.Generator().manual_seed(0)
     right = 0

@@ -11,9 +11,10 @@ On held-out pairs (never trained on), with the learned prior
    lower one.
 2. **Descent.** From a perturbation of ``--start-deg`` / ``--start-cm``, the pose is refined
    by CSD alone (Adam on the six pose parameters, ``--step-draws`` new ``(t, eps)`` draws at
-   every step), the CSD
-   gradient reaching the pose through :func:`diffreg_ops.render_depth` with
-   ``gradient="warp"`` (all six DOF) or ``"z"`` (the release's z-buffer gradient).
+   every step), the CSD gradient reaching the pose through :func:`diffreg_ops.render_depth`
+   with ``gradient="warp"`` (all six DOF) or ``"z"`` (the release's z-buffer gradient);
+   ``exact`` replaces CSD's injected residual by the true gradient of the same denoising
+   error, back-propagated through the prior (no Jacobian skipped).
 
 Writes a table to stdout, and with ``--png`` a plot of the ranking curve::
 
