@@ -160,6 +160,7 @@ def plot(path: Path, ladder: tuple[float, ...], med: list[float], frac: list[flo
         x0, y0, x1, y1 = pad + k * (pw + pad), pad, pad + k * (pw + pad) + pw, H - pad
         d.rectangle((x0, y0, x1, y1), outline="black")
         d.text((x0, 8), title, fill="black")
+        fmt = ".0f" if k else ".2g"
         lo, hi = (0.0, 100.0) if k else (min(0.0, min(ys)), max(ys) * 1.1 or 1.0)
         xs = [x0 + (x1 - x0) * (v / max(ladder)) for v in ladder]
         pts = [(x, y1 - (y1 - y0) * (y - lo) / (hi - lo)) for x, y in zip(xs, ys, strict=True)]
@@ -167,10 +168,10 @@ def plot(path: Path, ladder: tuple[float, ...], med: list[float], frac: list[flo
         for (x, y), v, y_val in zip(pts, ladder, ys, strict=True):
             d.ellipse((x - 3, y - 3, x + 3, y + 3), fill=(31, 119, 180))
             d.text((x - 8, y1 + 4), f"{v:g}", fill="black")
-            d.text((x + 4, y - 14), f"{y_val:.0f}", fill="gray")
+            d.text((x + 4, y - 14), format(y_val, fmt), fill="gray")
         d.text((x0, y1 + 20), "perturbation: deg (and 4 cm per deg)", fill="black")
-        d.text((x0 - 40, y0), f"{hi:.0f}", fill="black")
-        d.text((x0 - 40, y1 - 10), f"{lo:.0f}", fill="black")
+        d.text((x0 - 40, y0), format(hi, fmt), fill="black")
+        d.text((x0 - 40, y1 - 10), format(lo, fmt), fill="black")
     path.parent.mkdir(parents=True, exist_ok=True)
     img.save(path)
 
