@@ -16,6 +16,7 @@ import torch
 
 import diffreg_ops as dro
 from diffreg_ops.cli import main
+from diffreg_ops.csd_prior import controlnet_unet
 from diffreg_ops.models import (
     PixelLatents,
     PriorConfig,
@@ -24,7 +25,7 @@ from diffreg_ops.models import (
     load_trained_prior,
     save_trained_prior,
 )
-from diffreg_ops.models.train_prior import _predict, prior_examples
+from diffreg_ops.models.train_prior import prior_examples
 
 # the ranking test: the CSD t range of the measurement (docs/csd.rst: 73 % of 100 held-out
 # pairs ranked right at 5 deg / 20 cm) and its CI-sized bar
@@ -140,7 +141,7 @@ def test_save_and_load_roundtrip_offline_equals_the_training_forward(
     z_t, t = torch.randn_like(z), torch.tensor([5, 700])
     control = dro.depth_control_image(torch.rand(2, 1, 24, 32) + 1, size=(12, 16))
     with torch.no_grad():
-        expected = _predict(unet, controlnet, z_t, t, embeds.expand(2, -1, -1), control)
+        expected = controlnet_unet(unet, controlnet, z_t, t, embeds.expand(2, -1, -1), control)
         got = prior(z_t, t, control)
     torch.testing.assert_close(got, expected)
     # the control image acts on the prediction

@@ -66,6 +66,38 @@ def _as_prompt_list(prompt: str | Sequence[str], name: str) -> list[str]:
     return prompts
 
 
+def controlnet_unet(
+    unet: Any,
+    controlnet: Any,
+    x: torch.Tensor,
+    t: torch.Tensor,
+    emb: torch.Tensor,
+    control: torch.Tensor,
+    conditioning_scale: float = 1.0,
+    guess_mode: bool = False,
+) -> torch.Tensor:
+    """One ControlNet + UNet noise prediction: the ControlNet's residuals on ``x`` are
+    added to the UNet's skip connections (what the prior runs and what train-prior trains)."""
+    down, mid = controlnet(
+        x,
+        t,
+        encoder_hidden_states=emb,
+        controlnet_cond=control,
+        conditioning_scale=conditioning_scale,
+        guess_mode=guess_mode,
+        return_dict=False,
+    )
+    out: torch.Tensor = unet(
+        x,
+        t,
+        encoder_hidden_states=emb,
+        down_block_additional_residuals=down,
+        mid_block_additional_residual=mid,
+        return_dict=False,
+    )[0]
+    return out
+
+
 class DiffusersControlNetPrior(torch.nn.Module):
     """Noise predictor from a diffusers UNet and depth ControlNet, with classifier-free guidance.
 
@@ -324,24 +356,9 @@ class DiffusersControlNetPrior(torch.nn.Module):
         control: torch.Tensor,
         guess_mode: bool,
     ) -> torch.Tensor:
-        down, mid = self.controlnet(
-            x,
-            t,
-            encoder_hidden_states=emb,
-            controlnet_cond=control,
-            conditioning_scale=self.conditioning_scale,
-            guess_mode=guess_mode,
-            return_dict=False,
+        return controlnet_unet(
+            self.unet, self.controlnet, x, t, emb, control, self.conditioning_scale, guess_mode
         )
-        out: torch.Tensor = self.unet(
-            x,
-            t,
-            encoder_hidden_states=emb,
-            down_block_additional_residuals=down,
-            mid_block_additional_residual=mid,
-            return_dict=False,
-        )[0]
-        return out
 
     @staticmethod
     def encode_image(vae: Any, image: torch.Tensor) -> torch.Tensor:

@@ -7,13 +7,42 @@ it as a plain dict (:meth:`ModelConfig.to_dict`), so that a checkpoint loads wit
 
 from __future__ import annotations
 
+import sys
 from dataclasses import asdict, dataclass, fields
+from pathlib import Path
 from typing import Any, Literal
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover
+    import tomli as tomllib
 
 from .._checks import check_choice
 from ..pnp import Hessian
 
 __all__ = ["INFERENCE_KEYS", "ModelConfig"]
+
+
+def from_table(cls: Any, values: dict[str, Any], table: str) -> Any:
+    """The dataclass ``cls`` from one table of a config; unknown keys raise ValueError
+    listing the valid ones."""
+    names = [f.name for f in fields(cls)]
+    unknown = sorted(set(values) - set(names))
+    if unknown:
+        raise ValueError(f"[{table}]: unknown keys {unknown}; valid: {names}")
+    return cls(**values)
+
+
+def read_tables(path: str | Path, tables: tuple[str, ...]) -> dict[str, dict[str, Any]]:
+    """The tables of a TOML config (each ``{}`` when absent); unknown tables raise
+    ValueError listing the valid ones."""
+    with open(path, "rb") as f:
+        raw = tomllib.load(f)
+    unknown = sorted(set(raw) - set(tables))
+    if unknown:
+        raise ValueError(f"{path}: unknown tables {unknown}; valid: {sorted(tables)}")
+    return {t: raw.get(t, {}) for t in tables}
+
 
 #: The keys that only change how a trained model registers (``diffreg-ops eval`` takes
 #: them from its config, the architecture and weights from the checkpoint).
@@ -165,11 +194,8 @@ class ModelConfig:
     @classmethod
     def from_dict(cls, values: dict[str, Any]) -> ModelConfig:
         """A config from a mapping; unknown keys raise ValueError listing the valid ones."""
-        names = [f.name for f in fields(cls)]
-        unknown = sorted(set(values) - set(names))
-        if unknown:
-            raise ValueError(f"model config: unknown keys {unknown}; valid: {names}")
-        return cls(**values)
+        config: ModelConfig = from_table(cls, values, "model")
+        return config
 
     def to_dict(self) -> dict[str, Any]:
         """Plain values (checkpoint-safe)."""

@@ -20,7 +20,7 @@ folder, without network access. diffusers is an optional dependency
 from __future__ import annotations
 
 import json
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 from importlib import resources
 from pathlib import Path
 from typing import Any
@@ -30,6 +30,7 @@ from torch import nn
 
 from .._checks import ShapeError, check_float, check_image_size, check_shape
 from ..csd_prior import DiffusersControlNetPrior, _require
+from .config import from_table
 
 __all__ = [
     "PixelLatents",
@@ -112,11 +113,8 @@ class PriorConfig:
     @classmethod
     def from_dict(cls, values: dict[str, Any]) -> PriorConfig:
         """A config from a mapping; unknown keys raise ValueError listing the valid ones."""
-        names = [f.name for f in fields(cls)]
-        unknown = sorted(set(values) - set(names))
-        if unknown:
-            raise ValueError(f"[prior]: unknown keys {unknown}; valid: {names}")
-        return cls(**values)
+        config: PriorConfig = from_table(cls, values, "prior")
+        return config
 
     def to_dict(self) -> dict[str, Any]:
         """Plain JSON values."""

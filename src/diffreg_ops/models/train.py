@@ -21,20 +21,14 @@ from __future__ import annotations
 import json
 import math
 import os
-import sys
 import time
 from collections.abc import Iterator
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 from importlib import resources
 from pathlib import Path
 from typing import Any, Literal
 
 import torch
-
-if sys.version_info >= (3, 11):
-    import tomllib
-else:  # pragma: no cover
-    import tomli as tomllib
 
 from .._checks import check_choice
 from ..data import (
@@ -45,6 +39,7 @@ from ..data import (
     SyntheticStream,
     collate_samples,
 )
+from .config import from_table, read_tables
 from .model import ModelConfig, ReferenceModel
 
 __all__ = [
@@ -60,14 +55,6 @@ __all__ = [
 ]
 
 DataKind = Literal["synthetic", "stream", "matr"]
-
-
-def _from_dict(cls: Any, values: dict[str, Any], table: str) -> Any:
-    names = [f.name for f in fields(cls)]
-    unknown = sorted(set(values) - set(names))
-    if unknown:
-        raise ValueError(f"[{table}]: unknown keys {unknown}; valid: {names}")
-    return cls(**values)
 
 
 @dataclass
@@ -182,15 +169,11 @@ def load_config(path: str | Path) -> tuple[ModelConfig, DataConfig, TrainConfig]
         FileNotFoundError: no such file.
         ValueError: unknown tables or keys (the message lists the valid ones), bad values.
     """
-    with open(path, "rb") as f:
-        raw = tomllib.load(f)
-    unknown = sorted(set(raw) - {"model", "data", "train"})
-    if unknown:
-        raise ValueError(f"{path}: unknown tables {unknown}; valid: ['data', 'model', 'train']")
+    raw = read_tables(path, ("model", "data", "train"))
     return (
-        ModelConfig.from_dict(raw.get("model", {})),
-        _from_dict(DataConfig, raw.get("data", {}), "data"),
-        _from_dict(TrainConfig, raw.get("train", {}), "train"),
+        ModelConfig.from_dict(raw["model"]),
+        from_table(DataConfig, raw["data"], "data"),
+        from_table(TrainConfig, raw["train"], "train"),
     )
 
 

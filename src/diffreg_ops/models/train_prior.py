@@ -26,23 +26,18 @@ from __future__ import annotations
 import copy
 import json
 import math
-import sys
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any
 
 import torch
 
-if sys.version_info >= (3, 11):
-    import tomllib
-else:  # pragma: no cover
-    import tomli as tomllib
-
 from ..csd import depth_control_image
+from ..csd_prior import controlnet_unet
 from ..render import render_depth
+from .config import from_table, read_tables
 from .learned_prior import PixelLatents, PriorConfig, build_prior_modules, save_trained_prior
-from .train import DataConfig, _from_dict, _stream_loader, resolve_device
+from .train import DataConfig, _stream_loader, resolve_device
 
 __all__ = ["PriorTrainConfig", "load_prior_config", "prior_examples", "train_prior"]
 
@@ -123,13 +118,9 @@ def load_prior_config(path: str | Path) -> tuple[PriorConfig, DataConfig, PriorT
         ValueError: unknown tables or keys, bad values, or a data kind other than
             ``"stream"``, or a data size other than the prior's ``image_size``.
     """
-    with open(path, "rb") as f:
-        raw = tomllib.load(f)
-    unknown = sorted(set(raw) - {"prior", "data", "train"})
-    if unknown:
-        raise ValueError(f"{path}: unknown tables {unknown}; valid: ['data', 'prior', 'train']")
-    prior = PriorConfig.from_dict(raw.get("prior", {}))
-    data = _from_dict(DataConfig, {"kind": "stream", **raw.get("data", {})}, "data")
+    raw = read_tables(path, ("prior", "data", "train"))
+    prior = PriorConfig.from_dict(raw["prior"])
+    data = from_table(DataConfig, {"kind": "stream", **raw["data"]}, "data")
     if data.kind != "stream":
         raise ValueError(f"[data] kind: the prior trains on the stream, got {data.kind!r}")
     if (data.height, data.width) != prior.image_size:
@@ -137,7 +128,7 @@ def load_prior_config(path: str | Path) -> tuple[PriorConfig, DataConfig, PriorT
             f"[data] height, width: {(data.height, data.width)} differ from [prior] "
             f"image_size {prior.image_size}"
         )
-    return prior, data, _from_dict(PriorTrainConfig, raw.get("train", {}), "train")
+    return prior, data, from_table(PriorTrainConfig, raw["train"], "train")
 
 
 def prior_examples(
@@ -201,21 +192,6 @@ class _Buffer:
         assert self.items is not None
         idx = torch.randint(0, self.items.shape[0], (n,), generator=generator)
         return self.items[idx]
-
-
-def _predict(
-    unet: Any, controlnet: Any, z_t: torch.Tensor, t: torch.Tensor, emb: torch.Tensor, c: Any
-) -> torch.Tensor:
-    down, mid = controlnet(z_t, t, encoder_hidden_states=emb, controlnet_cond=c, return_dict=False)
-    out: torch.Tensor = unet(
-        z_t,
-        t,
-        encoder_hidden_states=emb,
-        down_block_additional_residuals=down,
-        mid_block_additional_residual=mid,
-        return_dict=False,
-    )[0]
-    return out
 
 
 def train_prior(
@@ -316,7 +292,11 @@ def train_prior(
         z_t = ab.sqrt() * z + (1 - ab).sqrt() * eps
         t0 = time.perf_counter()
         emb = embeds.expand(x.shape[0], -1, -1)
-        err = (_predict(unet, controlnet, z_t, tt, emb, control) - eps).square().mean((1, 2, 3))
+        err = (
+            (controlnet_unet(unet, controlnet, z_t, tt, emb, control) - eps)
+            .square()
+            .mean((1, 2, 3))
+        )
         if train_cfg.min_snr_gamma > 0:
             snr = ab.flatten() / (1 - ab.flatten())
             err = err * snr.clamp(max=train_cfg.min_snr_gamma) / snr
