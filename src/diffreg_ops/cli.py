@@ -7,6 +7,7 @@ import runpy
 import sys
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 __all__ = ["main"]
 
@@ -149,38 +150,32 @@ def _show_sample(args: argparse.Namespace) -> int:
     return 0
 
 
-def _train(args: argparse.Namespace) -> int:
-    from .models.train import load_config, train
-
+def _run_training(args: argparse.Namespace, command: str, load: Any, run: Any, label: str) -> int:
+    """``train`` and ``train-prior``: load the config, apply --steps / --out-dir, run."""
     try:
-        model_cfg, data_cfg, train_cfg = load_config(args.config)
+        first, data_cfg, train_cfg = load(args.config)
         if args.steps is not None:
             train_cfg.steps = args.steps
         if args.out_dir is not None:
             train_cfg.out_dir = args.out_dir
-        path = train(model_cfg, data_cfg, train_cfg, progress=not args.no_progress)
-    except (FileNotFoundError, ValueError) as exc:
-        print(f"diffreg-ops train: {exc}", file=sys.stderr)
+        path = run(first, data_cfg, train_cfg, progress=not args.no_progress)
+    except (FileNotFoundError, ValueError, ImportError) as exc:
+        print(f"diffreg-ops {command}: {exc}", file=sys.stderr)
         return 2
-    print(f"checkpoint: {path}")
+    print(f"{label}: {path}")
     return 0
+
+
+def _train(args: argparse.Namespace) -> int:
+    from .models.train import load_config, train
+
+    return _run_training(args, "train", load_config, train, "checkpoint")
 
 
 def _train_prior(args: argparse.Namespace) -> int:
     from .models.train_prior import load_prior_config, train_prior
 
-    try:
-        prior_cfg, data_cfg, train_cfg = load_prior_config(args.config)
-        if args.steps is not None:
-            train_cfg.steps = args.steps
-        if args.out_dir is not None:
-            train_cfg.out_dir = args.out_dir
-        folder = train_prior(prior_cfg, data_cfg, train_cfg, progress=not args.no_progress)
-    except (FileNotFoundError, ValueError, ImportError) as exc:
-        print(f"diffreg-ops train-prior: {exc}", file=sys.stderr)
-        return 2
-    print(f"prior: {folder}")
-    return 0
+    return _run_training(args, "train-prior", load_prior_config, train_prior, "prior")
 
 
 def _eval(args: argparse.Namespace) -> int:
