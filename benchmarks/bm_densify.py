@@ -5,7 +5,7 @@ python benchmarks/bm_densify.py [--quick] [--json out.json]
 Sparse float32 depth maps with 5 % valid pixels (depths 0.5-10 m), max_depth 15, Gaussian
 blur (OpenCV's ``sigma=0`` kernel). Implementations, side by side in one run:
 
-* ``ours``: :func:`diffreg_ops.densify_depth` (preset ``ip_basic``), forward under
+* ``ours``: :func:`diffreg_ops.densify_depth` (default preset ``freereg``), forward under
   ``no_grad``; ``ours fwd+bwd``: with a gradient, then ``backward`` of a fixed weighting.
 * ``opencv``: IP-Basic's ``fill_in_fast`` steps with OpenCV (``cv2.setNumThreads(1)``),
   one map at a time; forward only (not differentiable). In the fwd+bwd tables it is the
@@ -157,7 +157,7 @@ def main() -> None:
             fwd, fb = bench_case(H, W, B, args.min_run_time)
             fwd_rows += fwd
             fb_rows += fb
-    report("densify_depth (ip_basic), float32", fwd_rows + fb_rows, args)
+    report("densify_depth (freereg), float32", fwd_rows + fb_rows, args)
 
 
 if __name__ == "__main__":

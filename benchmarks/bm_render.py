@@ -14,7 +14,7 @@ pixel at N = 300k), float32, a camera-frame pose with gradients on R and t. Side
   gradient over all points tied with the minimum).
 * ``per-point loop``: the release's renderer, a Python loop over points with a hard
   z-buffer (forward only, N = 30k, B = 1: it takes seconds).
-* ``render_depth warp`` / ``z``: the full chain CSD uses (z-buffer + ``ip_basic``
+* ``render_depth warp`` / ``z``: the full chain CSD uses (z-buffer + ``freereg``
   densification), forward + backward with the warp gradient (all six pose DOF) or the
   z-only gradient, reported beside the projection.
 

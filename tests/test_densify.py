@@ -14,6 +14,7 @@ from hypothesis import strategies as st
 
 import diffreg_ops as dro
 from diffreg_ops import _morphology as mo
+from diffreg_ops._bilateral import bilateral, lut_error_bound
 
 from .helpers import gradcheck
 
@@ -34,16 +35,22 @@ def fill_in_fast_cv(
     extrapolate: bool = False,
     blur: str = "gaussian",
     sigma: float | None = None,
+    kernel: np.ndarray | None = None,
+    sigma_color: float = 1.5,
+    sigma_space: float = 2.0,
+    before_blur: list[np.ndarray] | None = None,
 ) -> np.ndarray:
-    """IP-Basic's ``fill_in_fast`` (blur_type="gaussian") with OpenCV, on one float32 map.
+    """IP-Basic's ``fill_in_fast`` with OpenCV, on one float32 map.
 
-    Written from the algorithm's steps: invert, 7x7 diamond dilation, 5x5 close, fill
-    from a 7x7 dilation, optional top extrapolation and 31x31 fill, 5x5 median, Gaussian
-    written where valid, invert back. OpenCV's own borders throughout.
+    Written from the algorithm's steps: invert, dilation by ``kernel`` (default the 7x7
+    diamond), 5x5 close, fill from a 7x7 dilation, optional top extrapolation and 31x31
+    fill, 5x5 median, then the Gaussian written where valid or the bilateral filter (d = 5)
+    written everywhere, invert back. OpenCV's own borders throughout. ``before_blur``
+    collects the map the blur saw.
     """
     md = np.float32(max_depth)
     d = np.where(depth > THRESHOLD, md - depth, depth).astype(np.float32)
-    d = cv2.dilate(d, _diamond(3))
+    d = cv2.dilate(d, _diamond(3) if kernel is None else kernel.astype(np.uint8))
     d = cv2.morphologyEx(d, cv2.MORPH_CLOSE, np.ones((5, 5), np.uint8))
     d = np.where(d < THRESHOLD, cv2.dilate(d, np.ones((7, 7), np.uint8)), d)
     if extrapolate:
@@ -52,8 +59,12 @@ def fill_in_fast_cv(
         d = np.where(np.arange(d.shape[0])[:, None] < top[None, :], top_value[None, :], d)
         d = np.where(d < THRESHOLD, cv2.dilate(d, np.ones((31, 31), np.uint8)), d)
     d = cv2.medianBlur(d, 5)
+    if before_blur is not None:
+        before_blur.append(d)
     if blur == "gaussian":
         d = np.where(d > THRESHOLD, cv2.GaussianBlur(d, (5, 5), sigma or 0), d)
+    elif blur == "bilateral":
+        d = cv2.bilateralFilter(d, 5, sigma_color, sigma_space)
     return np.where(d > THRESHOLD, md - d, d).astype(np.float32)
 
 
@@ -67,12 +78,14 @@ def _window(x: torch.Tensor, mask: np.ndarray) -> torch.Tensor:
     )
 
 
-def diff2i2p_reference(depth: torch.Tensor, max_depth: float, sigma: float) -> torch.Tensor:
+def diff2i2p_reference(
+    depth: torch.Tensor, max_depth: float, sigma: float, kernel: np.ndarray | None = None
+) -> torch.Tensor:
     """The released Diff2I2P torch variant, written from its description: zero padding for
     morphology and median, erode 3x3 then dilate 5x5, reflect-padded 5x5 Gaussian."""
     x = depth[:, 0]
     x = torch.where(x > 0.1, max_depth - x, x)
-    x = _window(x, _diamond(3)).amax(-1)
+    x = _window(x, _diamond(3) if kernel is None else kernel).amax(-1)
     x = _window(x, np.ones((3, 3))).amin(-1)
     x = _window(x, np.ones((5, 5))).amax(-1)
     x = torch.where(x < 0.1, _window(x, np.ones((7, 7))).amax(-1), x)
@@ -129,7 +142,7 @@ def _assert_parity(ours: torch.Tensor, depth: torch.Tensor, **kw: object) -> Non
 
 
 @pytest.mark.parametrize("extrapolate", [False, True])
-def test_ip_basic_matches_opencv_on_a_projected_scene(extrapolate: bool) -> None:
+def test_freereg_matches_opencv_on_a_projected_scene(extrapolate: bool) -> None:
     depth = scene_map()
     assert 0.05 < (depth > 0).double().mean() < 0.95
     _assert_parity(
@@ -139,14 +152,14 @@ def test_ip_basic_matches_opencv_on_a_projected_scene(extrapolate: bool) -> None
 
 @pytest.mark.parametrize("density", [0.01, 0.1])
 @pytest.mark.parametrize("extrapolate", [False, True])
-def test_ip_basic_matches_opencv_on_random_maps(density: float, extrapolate: bool) -> None:
+def test_freereg_matches_opencv_on_random_maps(density: float, extrapolate: bool) -> None:
     depth = sparse_maps(2, 96, 128, density, seed=int(density * 100))
     _assert_parity(
         dro.densify_depth(depth, extrapolate=extrapolate), depth, extrapolate=extrapolate
     )
 
 
-def test_ip_basic_matches_opencv_with_empty_regions_touching_the_border() -> None:
+def test_freereg_matches_opencv_with_empty_regions_touching_the_border() -> None:
     depth = sparse_maps(1, 80, 100, 0.05, seed=3)
     depth[:, :, :30, :40] = 0  # top-left corner
     depth[:, :, :, -25:] = 0  # right strip
@@ -156,7 +169,7 @@ def test_ip_basic_matches_opencv_with_empty_regions_touching_the_border() -> Non
         _assert_parity(out, depth, extrapolate=extrapolate)
 
 
-def test_ip_basic_matches_opencv_at_full_resolution() -> None:
+def test_freereg_matches_opencv_at_full_resolution() -> None:
     depth = sparse_maps(1, 480, 640, 0.05, seed=11)
     _assert_parity(dro.densify_depth(depth), depth)
 
@@ -165,7 +178,7 @@ def test_ip_basic_matches_opencv_at_full_resolution() -> None:
     ("blur", "sigma", "max_depth"),
     [("none", None, 15.0), ("gaussian", 1.3, 15.0), ("gaussian", None, 10.0)],
 )
-def test_ip_basic_options_match_opencv(blur: str, sigma: float | None, max_depth: float) -> None:
+def test_freereg_options_match_opencv(blur: str, sigma: float | None, max_depth: float) -> None:
     depth = sparse_maps(1, 60, 70, 0.08, seed=5).clamp_max(max_depth)
     out = dro.densify_depth(depth, blur=blur, sigma=sigma, max_depth=max_depth)
     _assert_parity(out, depth, blur=blur, sigma=sigma, max_depth=max_depth)
@@ -215,7 +228,7 @@ def test_float64_matches_opencv() -> None:
     density=st.sampled_from([0.0, 0.05, 0.3, 1.0]),
     extrapolate=st.booleans(),
 )
-def test_ip_basic_matches_opencv_on_any_size(
+def test_freereg_matches_opencv_on_any_size(
     seed: int, H: int, W: int, density: float, extrapolate: bool
 ) -> None:
     depth = sparse_maps(1, H, W, density, seed)
@@ -252,9 +265,213 @@ def test_diff2i2p_matches_its_reference(sigma: float | None) -> None:
 
 def test_presets_differ_near_the_border() -> None:
     depth = sparse_maps(1, 40, 40, 0.2, seed=1)
-    a = dro.densify_depth(depth, preset="ip_basic")
+    a = dro.densify_depth(depth, preset="freereg")
     b = dro.densify_depth(depth, preset="diff2i2p")
     assert not torch.allclose(a, b)
+
+
+# ---------------------------------------------------------------- kernels and bilateral
+
+# IP-Basic's named kernels, written out (depth_map_utils' FULL_/CROSS_/DIAMOND_KERNEL_*)
+CROSS_5 = [
+    [0, 0, 1, 0, 0],
+    [0, 0, 1, 0, 0],
+    [1, 1, 1, 1, 1],
+    [0, 0, 1, 0, 0],
+    [0, 0, 1, 0, 0],
+]
+DIAMOND_5 = [
+    [0, 0, 1, 0, 0],
+    [0, 1, 1, 1, 0],
+    [1, 1, 1, 1, 1],
+    [0, 1, 1, 1, 0],
+    [0, 0, 1, 0, 0],
+]
+# an asymmetric element without its centre (OpenCV anchors it at the centre all the same)
+ODD_5 = [
+    [1, 0, 0, 0, 0],
+    [0, 0, 1, 1, 0],
+    [1, 1, 0, 0, 1],
+    [0, 0, 0, 1, 0],
+    [0, 1, 1, 1, 1],
+]
+
+
+def test_structuring_elements_are_ip_basics() -> None:
+    assert dro.structuring_element("cross", 5).int().tolist() == CROSS_5
+    assert dro.structuring_element("diamond", 5).int().tolist() == DIAMOND_5
+    assert torch.equal(dro.structuring_element("diamond", 7), torch.from_numpy(_diamond(3) == 1))
+    assert bool(dro.structuring_element("full", 3).all())
+    assert dro.structuring_element("cross", 1).tolist() == [[True]]
+
+
+@pytest.mark.parametrize("bad", [("ring", 5), ("full", 4), ("cross", 0), ("diamond", True)])
+def test_bad_structuring_elements_raise(bad: tuple[object, object]) -> None:
+    with pytest.raises(ValueError, match="shape|size"):
+        dro.structuring_element(*bad)  # type: ignore[arg-type]
+
+
+def _kernel_array(kernel: object) -> np.ndarray:
+    if isinstance(kernel, tuple):
+        return dro.structuring_element(*kernel).numpy().astype(np.uint8)
+    return np.asarray(kernel, np.uint8)
+
+
+KERNELS = [
+    ("diamond", 5),
+    ("diamond", 11),
+    ("cross", 5),
+    ("cross", 7),
+    ("full", 3),
+    ("full", 7),
+    ("diamond", 1),
+    ODD_5,
+    torch.tensor(CROSS_5, dtype=torch.bool),
+]
+
+
+@pytest.mark.parametrize("kernel", KERNELS)
+def test_any_kernel_matches_opencv(kernel: object) -> None:
+    depth = sparse_maps(2, 50, 64, 0.08, seed=21)
+    out = dro.densify_depth(depth, kernel=kernel)
+    _assert_parity(out, depth, kernel=_kernel_array(kernel))
+    tracked = dro.densify_depth(depth.clone().requires_grad_(), kernel=kernel)
+    assert torch.equal(tracked.detach(), out)
+
+
+@pytest.mark.parametrize("kernel", [("cross", 5), ODD_5])
+def test_any_kernel_in_the_diff2i2p_preset(kernel: object) -> None:
+    depth = sparse_maps(2, 40, 44, 0.4, seed=22)
+    out = dro.densify_depth(depth, preset="diff2i2p", kernel=kernel)
+    ref = diff2i2p_reference(depth, 15.0, 1.0, _kernel_array(kernel))
+    torch.testing.assert_close(out, ref, rtol=0, atol=1e-5)
+    assert 0.3 < (out > 0).double().mean()  # a dense enough map: the test says something
+
+
+def _assert_bilateral_parity(ours: torch.Tensor, depth: torch.Tensor, **kw: object) -> None:
+    """Within OpenCV's lookup-table error of the bilateral step (and 1e-4 m); identical
+    validity."""
+    sc, ss = float(kw.get("sigma_color", 1.5)), float(kw.get("sigma_space", 2.0))  # type: ignore[arg-type]
+    for b in range(depth.shape[0]):
+        seen: list[np.ndarray] = []
+        ref = fill_in_fast_cv(depth[b, 0].numpy(), blur="bilateral", before_blur=seen, **kw)  # type: ignore[arg-type]
+        bound = lut_error_bound(torch.from_numpy(seen[0])[None], 2, sc, ss)[0].numpy()
+        err = np.abs(ours[b, 0].numpy().astype(np.float64) - ref)
+        assert (err <= bound).all(), float((err - bound).max())
+        if cv2.ipp.useIPP():  # OpenCV's own lookup table allows more (the bound)
+            assert err.max() <= 1e-4
+        np.testing.assert_array_equal(ours[b, 0].numpy() > 0.1, ref > 0.1)
+
+
+@pytest.mark.parametrize("extrapolate", [False, True])
+def test_ip_basic_preset_is_ip_basics_defaults(extrapolate: bool) -> None:
+    """IP-Basic's fill_in_fast defaults: max_depth 100, the 5x5 diamond, the bilateral blur
+    (d = 5, sigma_color 1.5, sigma_space 2.0) written everywhere."""
+    depth = torch.cat([scene_map(), sparse_maps(1, 120, 160, 0.05, seed=23)])
+    out = dro.densify_depth(depth, preset="ip_basic", extrapolate=extrapolate)
+    _assert_bilateral_parity(
+        out, depth, max_depth=100.0, kernel=np.array(DIAMOND_5, np.uint8), extrapolate=extrapolate
+    )
+    opts = dro.DepthDensifier(preset="ip_basic").options
+    assert (opts["max_depth"], opts["kernel"], opts["blur"]) == (100.0, ("diamond", 5), "bilateral")
+    assert (opts["sigma_color"], opts["sigma_space"]) == (1.5, 2.0)
+
+
+@pytest.mark.parametrize(("sigma_color", "sigma_space"), [(0.5, 2.0), (3.0, 1.0)])
+def test_bilateral_option_matches_opencv(sigma_color: float, sigma_space: float) -> None:
+    depth = sparse_maps(2, 60, 80, 0.06, seed=24)
+    out = dro.densify_depth(
+        depth, blur="bilateral", sigma_color=sigma_color, sigma_space=sigma_space
+    )
+    _assert_bilateral_parity(out, depth, sigma_color=sigma_color, sigma_space=sigma_space)
+
+
+@pytest.mark.parametrize("ipp", [True, False])
+def test_bilateral_filter_matches_opencv_within_its_lookup_error(ipp: bool) -> None:
+    """The filter alone on smooth and on depth-like maps, against both of OpenCV's paths:
+    Intel IPP's (the default where OpenCV is built with it: close to the exact Gaussian)
+    and OpenCV's own 4096-bin lookup table. Within the a-priori bound on both; within 1e-4
+    m on IPP's. The bound is not vacuous (the error reaches a fifth of it)."""
+    g = torch.Generator().manual_seed(3)
+    smooth = F.avg_pool2d(torch.rand(1, 1, 64, 84, generator=g) * 30, 5, 1)[:, 0]
+    holes = torch.rand(1, 60, 80, generator=g) * 29 + 70
+    holes[torch.rand(1, 60, 80, generator=g) < 0.3] = 0
+    worst = 0.0
+    was = cv2.ipp.useIPP()
+    cv2.ipp.setUseIPP(ipp)
+    try:
+        for x in (smooth, holes):
+            for sc in (0.5, 1.5):
+                ref = cv2.bilateralFilter(x[0].numpy(), 5, sc, 2.0)
+                err = np.abs(bilateral(x, 2, sc, 2.0)[0].numpy().astype(np.float64) - ref)
+                bound = lut_error_bound(x, 2, sc, 2.0)[0].numpy()
+                assert (err <= bound).all()
+                if cv2.ipp.useIPP():
+                    assert err.max() <= 1e-4
+                worst = max(worst, float((err / bound).max()))
+    finally:
+        cv2.ipp.setUseIPP(was)
+    assert worst > 0.2
+
+
+def test_bilateral_gradcheck_through_the_range_weights() -> None:
+    """Values spread over a few sigma_color: the range weights vary and carry gradient."""
+    g = torch.Generator().manual_seed(4)
+    x = torch.rand(2, 7, 9, generator=g, dtype=torch.float64) * 3
+    for sc, ss, r in ((1.5, 2.0, 2), (0.5, 2.0, 2), (0.4, 1.0, 1)):
+        assert gradcheck(lambda v, sc=sc, ss=ss, r=r: bilateral(v, r, sc, ss), (x,))
+    tiny = torch.rand(1, 2, 3, generator=g, dtype=torch.float64)  # the border folds twice
+    assert gradcheck(lambda v: bilateral(v, 2, 0.7, 2.0), (tiny,))
+
+
+def test_bilateral_range_weights_carry_gradient() -> None:
+    """Against a range-blind filter (huge sigma_color), the gradient differs: the range
+    weights are part of it."""
+    g = torch.Generator().manual_seed(5)
+    x = (torch.rand(1, 6, 6, generator=g, dtype=torch.float64) * 2).requires_grad_()
+    (ga,) = torch.autograd.grad(bilateral(x, 2, 0.5, 2.0)[0, 3, 3], x)
+    (gb,) = torch.autograd.grad(bilateral(x, 2, 1e6, 2.0)[0, 3, 3], x)
+    assert (ga - gb).abs().max() > 1e-3
+    assert torch.allclose(gb.sum(), torch.ones((), dtype=torch.float64))  # a plain average
+
+
+@pytest.mark.parametrize(
+    ("preset", "options"),
+    [
+        ("ip_basic", {}),
+        ("ip_basic", {"extrapolate": True, "kernel": ("cross", 5)}),
+        ("freereg", {"blur": "bilateral", "sigma_color": 0.5}),
+        ("freereg", {"kernel": ODD_5}),
+        ("diff2i2p", {"kernel": ("full", 3), "blur": "bilateral"}),
+    ],
+)
+def test_gradcheck_of_the_new_paths(preset: str, options: dict[str, object]) -> None:
+    mask, values = _distinct_sparse(2, 11, 13, 0.2, seed=9)
+    # spread the depths over a few bilateral sigmas, so that the range weights matter
+    values = values * 0.4
+
+    def fn(v: torch.Tensor) -> torch.Tensor:
+        depth = torch.zeros(mask.shape, dtype=v.dtype).masked_scatter(mask, v)
+        return dro.densify_depth(depth, preset=preset, **options)  # type: ignore[arg-type]
+
+    assert gradcheck(fn, (values,))
+
+
+@pytest.mark.parametrize(
+    ("kernel", "match"),
+    [
+        (("ring", 5), "shape"),
+        (("full", 4), "size"),
+        ([[1, 1], [1, 1]], "k odd"),
+        ([[0, 0, 0], [0, 0, 0], [0, 0, 0]], "nonzero"),
+        ([[0, 2, 0], [1, 1, 1], [0, 1, 0]], "0/1"),
+        ("diamond", "kernel"),
+        (5, "kernel"),
+    ],
+)
+def test_bad_kernels_raise(kernel: object, match: str) -> None:
+    with pytest.raises(ValueError, match=match):
+        dro.densify_depth(torch.zeros(1, 1, 8, 8), kernel=kernel)
 
 
 # ---------------------------------------------------------------- gradients
@@ -273,9 +490,9 @@ def _distinct_sparse(
 @pytest.mark.parametrize(
     ("preset", "blur", "extrapolate"),
     [
-        ("ip_basic", "gaussian", False),
-        ("ip_basic", "none", True),
-        ("ip_basic", "gaussian", True),
+        ("freereg", "gaussian", False),
+        ("freereg", "none", True),
+        ("freereg", "gaussian", True),
         ("diff2i2p", "gaussian", False),
         ("diff2i2p", "none", False),
     ],
@@ -316,7 +533,7 @@ def test_gradient_routes_to_the_selected_pixel() -> None:
 def test_grad_mode_does_not_change_the_value() -> None:
     for dtype in (torch.float32, torch.float64):
         depth = sparse_maps(2, 45, 60, 0.07, seed=6, dtype=dtype)
-        for preset in ("ip_basic", "diff2i2p"):
+        for preset in ("freereg", "diff2i2p"):
             plain = dro.densify_depth(depth, preset=preset, extrapolate=True)
             tracked = dro.densify_depth(
                 depth.clone().requires_grad_(), preset=preset, extrapolate=True
@@ -339,7 +556,7 @@ def test_batched_equals_per_image() -> None:
 
 def test_empty_maps_give_empty_maps(dtype: torch.dtype) -> None:
     zeros = torch.zeros(2, 1, 17, 23, dtype=dtype)
-    for preset in ("ip_basic", "diff2i2p"):
+    for preset in ("freereg", "diff2i2p"):
         assert torch.equal(dro.densify_depth(zeros, preset=preset, extrapolate=True), zeros)
     assert dro.densify_depth(torch.zeros(0, 1, 5, 5)).shape == (0, 1, 5, 5)
     g = zeros.clone().requires_grad_()
@@ -373,8 +590,10 @@ def test_bad_depth_raises(bad: torch.Tensor, match: str) -> None:
 @pytest.mark.parametrize(
     ("kwargs", "match"),
     [
-        ({"preset": "fast"}, "ip_basic"),
-        ({"blur": "bilateral"}, "gaussian"),
+        ({"preset": "fast"}, "freereg"),
+        ({"blur": "median"}, "bilateral"),
+        ({"sigma_color": 0.0}, "sigma_color"),
+        ({"sigma_space": -1.0}, "sigma_space"),
         ({"sigma": 0.0}, "sigma"),
         ({"sigma": "1"}, "sigma"),
         ({"max_depth": -1.0}, "max_depth"),
@@ -400,7 +619,13 @@ def test_module_equals_function() -> None:
         "blur": "gaussian",
         "sigma": 0.7,
         "extrapolate": True,
+        "kernel": ("diamond", 7),
+        "sigma_color": 1.5,
+        "sigma_space": 2.0,
     }
+    custom = dro.DepthDensifier(preset="ip_basic", kernel=ODD_5)
+    assert torch.equal(custom(depth), dro.densify_depth(depth, preset="ip_basic", kernel=ODD_5))
+    assert custom.options["kernel"] == tuple(tuple(row) for row in ODD_5)
 
 
 def test_merge_programs_are_pruned() -> None:

@@ -434,7 +434,7 @@ def test_render_bad_options() -> None:
     with pytest.raises(ValueError, match="densify"):
         dro.render_depth(pts, R, t, K0, SIZE, densify="ip_basic")  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="valid keys"):
-        dro.render_depth(pts, R, t, K0, SIZE, densify={"kernel": 5})
+        dro.render_depth(pts, R, t, K0, SIZE, densify={"kernel_size": 5})
     with pytest.raises(ValueError, match="preset"):
         dro.render_depth(pts, R, t, K0, SIZE, densify={"preset": "multiscale"})
     with pytest.raises(ValueError, match="gradient"):

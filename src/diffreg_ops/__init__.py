@@ -24,7 +24,7 @@ from .csd import (
 )
 from .csd_prior import DiffusersControlNetPrior
 from .dct import DeformableCorrespondenceTuning, deformable_correspondence_tuning
-from .densify import DepthDensifier, densify_depth
+from .densify import DepthDensifier, densify_depth, structuring_element
 from .losses import (
     CircleLoss,
     CoarseCircleLoss,
@@ -42,7 +42,7 @@ from .render import DepthRenderer, project_depth, render_depth
 # Each layer module adds its import block above this line and its names to __all__ below
 # (and to tests/public_api.txt).
 
-__version__ = "0.1.0"
+__version__ = "0.2.0"
 
 __all__ = [
     "BPnP",
@@ -86,5 +86,6 @@ __all__ = [
     "project_points",
     "render_depth",
     "rotation_angle_between",
+    "structuring_element",
     "transform_points",
 ]

@@ -41,8 +41,9 @@ __all__: list[str] = []
 
 Tensor = torch.Tensor
 
-# Pad width of the shared buffers: the widest stage (ip_basic's diamond-7 then full-5
-# dilation) reads 5 pixels around each output, and the median needs one spare row.
+# Least pad width of the shared buffers: the widest fixed stage (the diamond-7 then full-5
+# dilation) reads 5 pixels around each output, and the median needs one spare row. A Frame
+# for a wider structuring element pads by its radius.
 PAD = 5
 # Bytes per band tensor on CPU (measured best on a 2 MiB-L2 core: larger bands spill the
 # median's two dozen live temporaries out of L2, smaller ones pay per-op overhead).
@@ -346,10 +347,10 @@ def reflect101(i: int, n: int) -> int:
 class Frame:
     """Geometry of the shared padded buffers for a batch of ``(H, W)`` maps."""
 
-    def __init__(self, B: int, H: int, W: int, device: torch.device) -> None:
-        self.B, self.H, self.W = B, H, W
-        self.Hp, self.Wp = H + 2 * PAD, W + 2 * PAD
-        self.lo, self.hi = PAD, B * self.Hp - PAD  # output rows of the tall view
+    def __init__(self, B: int, H: int, W: int, device: torch.device, pad: int = PAD) -> None:
+        self.B, self.H, self.W, self.pad = B, H, W, max(pad, PAD)
+        self.Hp, self.Wp = H + 2 * self.pad, W + 2 * self.pad
+        self.lo, self.hi = self.pad, B * self.Hp - self.pad  # output rows of the tall view
         self.cpu = device.type == "cpu"
 
     def new(self, like: Tensor, dtype: torch.dtype | None = None) -> Tensor:
@@ -358,7 +359,8 @@ class Frame:
         )
 
     def interior(self, buf: Tensor) -> Tensor:
-        return buf[:, PAD : PAD + self.H, PAD : PAD + self.W]
+        P = self.pad
+        return buf[:, P : P + self.H, P : P + self.W]
 
     def bands(self, even: bool, itemsize: int) -> Iterator[tuple[int, int]]:
         """Row ranges ``[r0, r1)`` of the tall view covering every map's interior rows."""
@@ -373,7 +375,7 @@ class Frame:
 
     def fill_border(self, buf: Tensor, mode: str, value: float | int, halo: int) -> None:
         """Set the ``halo`` cells around each map's interior by the border rule."""
-        H, W, P = self.H, self.W, PAD
+        H, W, P = self.H, self.W, self.pad
         if mode == "constant":
             buf[:, P - halo : P, :] = value
             buf[:, P + H : P + H + halo, :] = value
@@ -432,7 +434,8 @@ def run_stage(
     else:
         frame.fill_border(src, stage.border, 0, h)
     tin, tout = src.view(-1, frame.Wp), dst.view(-1, frame.Wp)
-    cols_in, cols_out = slice(PAD - h, PAD + frame.W + h), slice(PAD, PAD + frame.W)
+    P = frame.pad
+    cols_in, cols_out = slice(P - h, P + frame.W + h), slice(P, P + frame.W)
     bands = list(frame.bands(stage.even, src.element_size()))
     rows = max(r1 - r0 for r0, r1 in bands) + 2 * h
     ws: Scratch | NoScratch = Scratch.for_band(src, rows * (frame.W + 2 * h)) or NoScratch(src)
@@ -519,8 +522,14 @@ def line(
 
 def line_doubling(is_max: bool, x: Tensor, radius: int, dim: int) -> Tensor:
     """:func:`line` for wide windows: ``O(log radius)`` ops by doubling (allocates)."""
+    return window(is_max, x, 2 * radius + 1, dim)
+
+
+def window(is_max: bool, x: Tensor, win: int, dim: int) -> Tensor:
+    """Max (min) over ``x[c : c + win]`` along ``dim`` for every ``c``; shrinks ``dim`` by
+    ``win - 1``. ``O(log win)`` ops by doubling (allocates)."""
     f = torch.maximum if is_max else torch.minimum
-    win, w, v = 2 * radius + 1, 1, x
+    w, v = 1, x
     while 2 * w <= win:
         L = v.shape[dim] - w
         v = f(v.narrow(dim, 0, L), v.narrow(dim, w, L))
@@ -563,24 +572,65 @@ def blend_fill(
     return torch.bitwise_xor(centre, filled, out=out)
 
 
-def stage_dilate_diamond(then_square: int) -> BandFn:
-    """7x7 diamond dilation (three 3x3 crosses), optionally followed by a full square
-    dilation of radius ``then_square``. With borders that ignore outside pixels the
-    composition equals OpenCV's two separate dilations: both structuring elements are
-    convex and symmetric, so every pixel pair linked through an outside pixel is also
-    linked through an inside one."""
+def stage_dilate_diamond(radius: int, then_square: int) -> BandFn:
+    """Dilation by the diamond ``|i| + |j| <= radius`` (``radius`` 3x3 crosses), optionally
+    followed by a full square dilation of radius ``then_square`` (halo: their sum). With
+    borders that ignore outside pixels the composition equals OpenCV's separate dilations:
+    the structuring elements are convex and symmetric, so every pixel pair linked through
+    an outside pixel is also linked through an inside one."""
 
     def fn(x: Tensor, out: Tensor, domain: Domain, ws: Scratch | NoScratch) -> None:
-        v1 = cross(True, x, ws)
-        v2 = cross(True, v1, ws)
-        ws.put(v1)
+        v = x
+        for k in range(radius):
+            last = k == radius - 1 and not then_square
+            w = cross(True, v, ws, out if last else None)
+            if v is not x:
+                ws.put(v)
+            v = w
         if then_square:
-            v3 = cross(True, v2, ws)
-            square(True, v3, then_square, ws, out)
-            ws.put(v3)
-        else:
-            cross(True, v2, ws, out)
-        ws.put(v2)
+            square(True, v, then_square, ws, out)
+            if v is not x:
+                ws.put(v)
+
+    return fn
+
+
+def kernel_runs(kernel: Sequence[Sequence[bool]]) -> tuple[tuple[int, int, int], ...]:
+    """The horizontal runs ``(row, first, last)`` of a ``(k, k)`` structuring element, as
+    offsets from its centre."""
+    r = len(kernel) // 2
+    runs = []
+    for i, row in enumerate(kernel):
+        j = 0
+        while j < len(row):
+            if row[j]:
+                j0 = j
+                while j + 1 < len(row) and row[j + 1]:
+                    j += 1
+                runs.append((i - r, j0 - r, j - r))
+            j += 1
+    return tuple(runs)
+
+
+def stage_kernel(is_max: bool, runs: tuple[tuple[int, int, int], ...], radius: int) -> BandFn:
+    """Max (min) over any structuring element given by its :func:`kernel_runs` (halo
+    ``radius``), as OpenCV's ``dilate`` (``erode``) with the anchor at the centre: each
+    run is a window along the row, shared by the runs of equal length, then shifted."""
+    f = torch.maximum if is_max else torch.minimum
+
+    def fn(x: Tensor, out: Tensor, domain: Domain, ws: Scratch | NoScratch) -> None:
+        h = radius
+        rows, W = x.shape[0] - 2 * h, x.shape[1] - 2 * h
+        windows: dict[int, Tensor] = {}
+        for k, (di, j0, j1) in enumerate(runs):
+            n = j1 - j0 + 1
+            if n not in windows:
+                windows[n] = window(is_max, x, n, 1)
+            piece = windows[n][h + di : h + di + rows, h + j0 : h + j0 + W]
+            if k == 0:
+                out.copy_(piece)
+            else:
+                f(out, piece, out=out)
 
     return fn
 

@@ -316,7 +316,16 @@ class _PoseWarp(torch.autograd.Function):
         return (g if ctx.needs_input_grad[0] else None), grad_dR, grad_dt, None
 
 
-_DENSIFY_KEYS = ("max_depth", "preset", "blur", "sigma", "extrapolate")
+_DENSIFY_KEYS = (
+    "max_depth",
+    "preset",
+    "blur",
+    "sigma",
+    "extrapolate",
+    "kernel",
+    "sigma_color",
+    "sigma_space",
+)
 
 
 def _densify_options(densify: object) -> dict[str, Any]:
