@@ -24,7 +24,13 @@ from .csd import (
 )
 from .csd_prior import DiffusersControlNetPrior
 from .dct import DeformableCorrespondenceTuning, deformable_correspondence_tuning
-from .densify import DepthDensifier, densify_depth, structuring_element
+from .densify import (
+    DepthDensifier,
+    MultiscaleDepthDensifier,
+    densify_depth,
+    densify_depth_multiscale,
+    structuring_element,
+)
 from .losses import (
     CircleLoss,
     CoarseCircleLoss,
@@ -55,6 +61,7 @@ __all__ = [
     "DepthRenderer",
     "DiffusersControlNetPrior",
     "FineCircleLoss",
+    "MultiscaleDepthDensifier",
     "OffsetLoss",
     "PnPSolution",
     "RansacSolution",
@@ -70,6 +77,7 @@ __all__ = [
     "data",
     "deformable_correspondence_tuning",
     "densify_depth",
+    "densify_depth_multiscale",
     "depth_control_image",
     "fine_circle_loss",
     "inject_gradient",

@@ -654,6 +654,24 @@ def stage_fill(radius: int) -> BandFn:
     return fn
 
 
+def dilation_stages(kernel: Tensor, then_square: int, border: str) -> list[Stage]:
+    """Dilation by ``kernel`` (a ``(k, k)`` bool tensor), then (``then_square``) a full square
+    dilation of that radius, fused into one stage where the two compose exactly (diamonds
+    and squares)."""
+    k = kernel.shape[0]
+    r = k // 2
+    i = torch.arange(-r, r + 1).abs()
+    diamond = bool(torch.equal(kernel.cpu(), i[:, None] + i[None, :] <= r))
+    if r and diamond:
+        return [Stage(stage_dilate_diamond(r, then_square), r + then_square, border)]
+    if r and bool(kernel.all()):
+        return [Stage(stage_square(True, r + then_square), r + then_square, border)]
+    stages = [Stage(stage_kernel(True, kernel_runs(kernel.tolist()), r), r, border)]
+    if then_square:
+        stages.append(Stage(stage_square(True, then_square), then_square, border))
+    return stages
+
+
 # ------------------------------------------------------------------ 5x5 median
 
 
@@ -744,7 +762,7 @@ def gaussian_taps(sigma: float | None) -> tuple[float, float, float]:
     return w[0] / s, w[1] / s, w[2] / s
 
 
-def _blur_line(
+def blur_line(
     x: Tensor, taps: tuple[float, float, float], dim: int, ws: Scratch | NoScratch
 ) -> Tensor:
     k0, k1, k2 = taps
@@ -766,8 +784,8 @@ def stage_blur(taps: tuple[float, float, float] | None, max_depth: float | None)
         if taps is None:
             z = centre
         else:
-            h = _blur_line(x, taps, 1, ws)
-            z = _blur_line(h, taps, 0, ws)
+            h = blur_line(x, taps, 1, ws)
+            z = blur_line(h, taps, 0, ws)
             ws.put(h)
             m = domain.mask_above(centre, out=ws.get(tuple(centre.shape)))
             z.mul_(m).add_(m.neg_().add_(1).mul_(centre))  # exact blend for a 0/1 mask
