@@ -576,7 +576,9 @@ def _check_multiscale_options(
     check_choice(blur, "blur", Blur)
     return _MultiscaleOptions(
         float(md),  # type: ignore[arg-type]
-        *kernels,
+        kernels[0],
+        kernels[1],
+        kernels[2],
         (float(bins[0]), float(bins[1])),
         extrapolate,
         blur,
