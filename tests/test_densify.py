@@ -17,55 +17,12 @@ from diffreg_ops import _morphology as mo
 from diffreg_ops._bilateral import bilateral, lut_error_bound
 
 from .helpers import gradcheck
+from .ipbasic_opencv import diamond, fill_in_fast_cv
 
 THRESHOLD = np.float32(0.1)
 
 
 # ---------------------------------------------------------------- references
-
-
-def _diamond(radius: int) -> np.ndarray:
-    i = np.abs(np.arange(-radius, radius + 1))
-    return (i[:, None] + i[None, :] <= radius).astype(np.uint8)
-
-
-def fill_in_fast_cv(
-    depth: np.ndarray,
-    max_depth: float = 15.0,
-    extrapolate: bool = False,
-    blur: str = "gaussian",
-    sigma: float | None = None,
-    kernel: np.ndarray | None = None,
-    sigma_color: float = 1.5,
-    sigma_space: float = 2.0,
-    before_blur: list[np.ndarray] | None = None,
-) -> np.ndarray:
-    """IP-Basic's ``fill_in_fast`` with OpenCV, on one float32 map.
-
-    Written from the algorithm's steps: invert, dilation by ``kernel`` (default the 7x7
-    diamond), 5x5 close, fill from a 7x7 dilation, optional top extrapolation and 31x31
-    fill, 5x5 median, then the Gaussian written where valid or the bilateral filter (d = 5)
-    written everywhere, invert back. OpenCV's own borders throughout. ``before_blur``
-    collects the map the blur saw.
-    """
-    md = np.float32(max_depth)
-    d = np.where(depth > THRESHOLD, md - depth, depth).astype(np.float32)
-    d = cv2.dilate(d, _diamond(3) if kernel is None else kernel.astype(np.uint8))
-    d = cv2.morphologyEx(d, cv2.MORPH_CLOSE, np.ones((5, 5), np.uint8))
-    d = np.where(d < THRESHOLD, cv2.dilate(d, np.ones((7, 7), np.uint8)), d)
-    if extrapolate:
-        top = np.argmax(d > THRESHOLD, axis=0)
-        top_value = d[top, np.arange(d.shape[1])]
-        d = np.where(np.arange(d.shape[0])[:, None] < top[None, :], top_value[None, :], d)
-        d = np.where(d < THRESHOLD, cv2.dilate(d, np.ones((31, 31), np.uint8)), d)
-    d = cv2.medianBlur(d, 5)
-    if before_blur is not None:
-        before_blur.append(d)
-    if blur == "gaussian":
-        d = np.where(d > THRESHOLD, cv2.GaussianBlur(d, (5, 5), sigma or 0), d)
-    elif blur == "bilateral":
-        d = cv2.bilateralFilter(d, 5, sigma_color, sigma_space)
-    return np.where(d > THRESHOLD, md - d, d).astype(np.float32)
 
 
 def _window(x: torch.Tensor, mask: np.ndarray) -> torch.Tensor:
@@ -85,7 +42,7 @@ def diff2i2p_reference(
     morphology and median, erode 3x3 then dilate 5x5, reflect-padded 5x5 Gaussian."""
     x = depth[:, 0]
     x = torch.where(x > 0.1, max_depth - x, x)
-    x = _window(x, _diamond(3) if kernel is None else kernel).amax(-1)
+    x = _window(x, diamond(3) if kernel is None else kernel).amax(-1)
     x = _window(x, np.ones((3, 3))).amin(-1)
     x = _window(x, np.ones((5, 5))).amax(-1)
     x = torch.where(x < 0.1, _window(x, np.ones((7, 7))).amax(-1), x)
@@ -300,7 +257,7 @@ ODD_5 = [
 def test_structuring_elements_are_ip_basics() -> None:
     assert dro.structuring_element("cross", 5).int().tolist() == CROSS_5
     assert dro.structuring_element("diamond", 5).int().tolist() == DIAMOND_5
-    assert torch.equal(dro.structuring_element("diamond", 7), torch.from_numpy(_diamond(3) == 1))
+    assert torch.equal(dro.structuring_element("diamond", 7), torch.from_numpy(diamond(3) == 1))
     assert bool(dro.structuring_element("full", 3).all())
     assert dro.structuring_element("cross", 1).tolist() == [[True]]
 

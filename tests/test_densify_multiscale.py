@@ -11,70 +11,8 @@ import diffreg_ops as dro
 from diffreg_ops._bilateral import lut_error_bound
 
 from .helpers import gradcheck
+from .ipbasic_opencv import fill_in_multiscale_cv
 from .test_densify import CROSS_5, ODD_5, _distinct_sparse, scene_map
-
-T = np.float32(0.1)
-
-
-def _cross(size: int) -> np.ndarray:
-    k = np.zeros((size, size), np.uint8)
-    k[size // 2, :] = 1
-    k[:, size // 2] = 1
-    return k
-
-
-def _top(valid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    first = np.argmax(valid, axis=0)  # 0 for a column without a valid pixel
-    return np.arange(valid.shape[0])[:, None] >= first[None, :], first
-
-
-def fill_in_multiscale_cv(
-    depth: np.ndarray,
-    max_depth: float = 100.0,
-    kernels: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
-    bins: tuple[float, float] = (15.0, 30.0),
-    extrapolate: bool = False,
-    blur: str = "bilateral",
-    sigma_color: float = 0.5,
-    sigma_space: float = 2.0,
-    before_blur: list[np.ndarray] | None = None,
-) -> np.ndarray:
-    """IP-Basic's ``fill_in_multiscale`` with OpenCV on one float32 map, written from its
-    published steps (bins before the inversion; per-bin dilations, near written last;
-    close 5x5; masked median; top mask; 9x9 fill; extrapolation or a second top mask; six
-    masked 5x5 fills; masked median; the blur; inversion back)."""
-    near_k, med_k, far_k = kernels or (_cross(7), _cross(5), _cross(3))
-    md = np.float32(max_depth)
-    d = depth.astype(np.float32)
-    near = (d > T) & (d <= bins[0])
-    med = (d > bins[0]) & (d <= bins[1])
-    far = d > bins[1]
-    s1 = np.where(d > T, md - d, d).astype(np.float32)
-    s2 = s1.copy()
-    for mask, k in ((far, far_k), (med, med_k), (near, near_k)):
-        dilated = cv2.dilate(s1 * mask, k.astype(np.uint8))
-        s2 = np.where(dilated > T, dilated, s2)
-    s3 = cv2.morphologyEx(s2, cv2.MORPH_CLOSE, np.ones((5, 5), np.uint8))
-    s4 = np.where(s3 > T, cv2.medianBlur(s3, 5), s3)
-    top, _ = _top(s4 > T)
-    s5 = np.where(~(s4 > T) & top, cv2.dilate(s4, np.ones((9, 9), np.uint8)), s4)
-    top, first = _top(s5 > T)
-    if extrapolate:
-        s7 = np.where(top, s5, s5[first, np.arange(s5.shape[1])][None, :])
-        top = np.ones_like(top)
-    else:
-        s7 = s5
-    for _ in range(6):
-        s7 = np.where((s7 < T) & top, cv2.dilate(s7, np.ones((5, 5), np.uint8)), s7)
-    valid = (s7 > T) & top
-    s7 = np.where(valid, cv2.medianBlur(s7, 5), s7)
-    if before_blur is not None:
-        before_blur.append(s7)
-    if blur == "gaussian":
-        s7 = np.where((s7 > T) & top, cv2.GaussianBlur(s7, (5, 5), 0), s7)
-    elif blur == "bilateral":
-        s7 = np.where(valid, cv2.bilateralFilter(s7, 5, sigma_color, sigma_space), s7)
-    return np.where(s7 > T, md - s7, s7).astype(np.float32)
 
 
 def far_maps(B: int, H: int, W: int, density: float, seed: int) -> torch.Tensor:

@@ -24,10 +24,12 @@ per tap. With ``c = -1 / (2 sigma_color^2)`` and ``a_p = g_p / sum_q w_pq``::
 from __future__ import annotations
 
 import math
+from collections.abc import Iterator
 from functools import cache
 from typing import Any
 
 import torch
+import torch.nn.functional as F
 
 from ._morphology import reflect101
 
@@ -50,75 +52,135 @@ def disc_taps(radius: int, sigma_space: float) -> tuple[tuple[int, int, float], 
 def _padded(x: Tensor, r: int) -> Tensor:
     """``(B, H, W) -> (B, H + 2r, W + 2r)`` with the border reflected (reflect-101)."""
     H, W = x.shape[-2:]
+    if r < H and r < W:  # torch's "reflect" is reflect-101, and much faster than gathers
+        return F.pad(x[:, None], (r, r, r, r), mode="reflect")[:, 0]
     rows = torch.tensor([reflect101(i, H) for i in range(-r, H + r)], device=x.device)
     cols = torch.tensor([reflect101(i, W) for i in range(-r, W + r)], device=x.device)
     return x.index_select(-2, rows).index_select(-1, cols)
 
 
-def _fold(gp: Tensor, r: int, H: int, W: int) -> Tensor:
+def _fold(gp: Tensor, x: Tensor, r: int) -> Tensor:
     """Adjoint of :func:`_padded`: add each padded cell's gradient to its source pixel."""
+    H, W = x.shape[-2:]
+    if r < H and r < W:
+        return torch.ops.aten.reflection_pad2d_backward(gp[:, None], x[:, None], [r] * 4)[:, 0]
     rows = torch.tensor([reflect101(i, H) for i in range(-r, H + r)], device=gp.device)
     cols = torch.tensor([reflect101(i, W) for i in range(-r, W + r)], device=gp.device)
     g = gp.new_zeros(gp.shape[0], H, W + 2 * r).index_add_(1, rows, gp)
     return gp.new_zeros(gp.shape[0], H, W).index_add_(2, cols, g)
 
 
+def _floor(dtype: torch.dtype) -> float:
+    """The least exponent whose ``exp`` is a normal number of ``dtype``. Clamping there
+    keeps ``exp`` off its slow subnormal path; the weights it raises (below 1.2e-38 in
+    float32) move no result by a representable amount."""
+    return math.log(torch.finfo(dtype).tiny) + 0.5
+
+
+def _half_taps(radius: int, sigma_space: float) -> tuple[tuple[int, int, float], ...]:
+    """One tap of each pair ``(i, j)``, ``(-i, -j)``: the pair shares its range weight."""
+    return tuple((i, j, s) for i, j, s in disc_taps(radius, sigma_space) if (i, j) > (0, 0))
+
+
+def _pairs(
+    p: Tensor, radius: int, sigma_color: float, sigma_space: float
+) -> Iterator[tuple[tuple[Tensor, Tensor, Tensor, Tensor], tuple[slice, slice]]]:
+    """For each pair of taps ``(+o, -o)`` of the padded maps ``p`` (pad ``radius``):
+    ``(w+, v+, w-, v-)`` (each interior pixel's weight and neighbour value for the two
+    taps) and the neighbour ``+o``'s slice of ``p``. The weight of the pair ``(q, q + o)``
+    serves both pixels, ``q``'s tap ``+o`` and ``(q + o)``'s tap ``-o``, so a pair costs one
+    ``exp``, computed over the box of the ``q`` that either needs (reflected pixels
+    included)."""
+    r = radius
+    H, W = p.shape[-2] - 2 * r, p.shape[-1] - 2 * r
+    c = -0.5 / sigma_color**2
+    lo = _floor(p.dtype)
+    for i, j, s in _half_taps(r, sigma_space):
+        # q spans rows [r - i, r + H) (i >= 0) and columns [r - max(j, 0), r + W - min(j, 0))
+        r0, c0 = r - i, r - max(j, 0)
+        h, w_ = H + i, W + abs(j)
+        a = p[:, r0 : r0 + h, c0 : c0 + w_]
+        b = p[:, r0 + i : r0 + i + h, c0 + j : c0 + j + w_]
+        wq = torch.sub(b, a).square_().mul_(c).add_(math.log(s)).clamp_(min=lo).exp_()
+        at_p = (slice(i, i + H), slice(r - c0, r - c0 + W))  # q = p: p's tap +o
+        at_back = (slice(0, H), slice(r - c0 - j, r - c0 - j + W))  # q = p - o: tap -o
+        taps = (
+            wq[:, at_p[0], at_p[1]],
+            b[:, at_p[0], at_p[1]],
+            wq[:, at_back[0], at_back[1]],
+            a[:, at_back[0], at_back[1]],
+        )
+        yield taps, (slice(r + i, r + i + H), slice(r + j, r + j + W))
+
+
+# rows per band on the CPU: a band's maps stay in the L2 cache (as in _morphology)
+_BAND_BYTES = 256 * 1024
+
+
 def _forward(
     x: Tensor, radius: int, sigma_color: float, sigma_space: float
 ) -> tuple[Tensor, Tensor]:
-    H, W = x.shape[-2:]
-    p = _padded(x, radius)
-    c = -0.5 / sigma_color**2
-    num, den = x.clone(), torch.ones_like(x)
-    for i, j, s in disc_taps(radius, sigma_space):
-        v = p[:, radius + i : radius + i + H, radius + j : radius + j + W]
-        w = (v - x).square_().mul_(c).exp_().mul_(s)
-        num.addcmul_(w, v)
-        den.add_(w)
-    return num.div_(den), den
+    """``(y, sum_q w_pq)``, in bands of rows on the CPU."""
+    r, (H, W) = radius, x.shape[-2:]
+    p = _padded(x, r)
+    y, den = torch.empty_like(x), torch.ones_like(x)
+    rows = max(8, _BAND_BYTES // (W * x.element_size())) if x.device.type == "cpu" else H
+    for r0 in range(0, H, rows):
+        r1 = min(r0 + rows, H)
+        num, d = x[:, r0:r1].clone(), den[:, r0:r1]
+        for (wf, vf, wb, vb), _ in _pairs(p[:, r0 : r1 + 2 * r], r, sigma_color, sigma_space):
+            num.addcmul_(wf, vf).addcmul_(wb, vb)
+            d.add_(wf).add_(wb)
+        torch.div(num, d, out=y[:, r0:r1])
+    return y, den
 
 
 class _Bilateral(torch.autograd.Function):
     @staticmethod
-    def forward(x: Tensor, radius: int, sigma_color: float, sigma_space: float) -> Tensor:
-        return _forward(x, radius, sigma_color, sigma_space)[0]
+    def forward(
+        x: Tensor, radius: int, sigma_color: float, sigma_space: float
+    ) -> tuple[Tensor, Tensor]:
+        return _forward(x, radius, sigma_color, sigma_space)
 
     @staticmethod
     def setup_context(ctx: Any, inputs: tuple[Any, ...], output: Any) -> None:
         x, radius, sigma_color, sigma_space = inputs
-        ctx.save_for_backward(x, output)
+        ctx.mark_non_differentiable(output[1])
+        ctx.save_for_backward(x, *output)
         ctx.options = (radius, sigma_color, sigma_space)
 
     @staticmethod
-    def backward(ctx: Any, g: Tensor) -> tuple[Tensor | None, None, None, None]:
-        x, y = ctx.saved_tensors
+    def backward(ctx: Any, g: Tensor, _: Tensor) -> tuple[Tensor | None, None, None, None]:
+        x, y, den = ctx.saved_tensors
         radius, sigma_color, sigma_space = ctx.options
         r, (H, W) = radius, x.shape[-2:]
-        p = _padded(x, r)
-        c = -0.5 / sigma_color**2
-        den = torch.ones_like(x)
-        taps = disc_taps(r, sigma_space)
-        weights = []
-        for i, j, s in taps:  # the denominators first: a = g / D
-            v = p[:, r + i : r + i + H, r + j : r + j + W]
-            w = (v - x).square_().mul_(c).exp_().mul_(s)
-            den.add_(w)
-            weights.append(w)
+        k = -1.0 / sigma_color**2  # 2 c
         a = g / den
         centre = a.clone()
+        p = _padded(x, r)
         gp = torch.zeros_like(p)
-        for (i, j, _), w in zip(taps, weights, strict=True):
-            v = p[:, r + i : r + i + H, r + j : r + j + W]
-            t = (v - x).mul_(v - y).mul_(w).mul_(2 * c).mul_(a)  # a t_pq
-            centre.sub_(t)
-            gp[:, r + i : r + i + H, r + j : r + j + W].add_(w.mul_(a).add_(t))
-        return centre + _fold(gp, r, H, W), None, None, None
+        for (wf, vf, wb, vb), (rows, cols) in _pairs(p, r, sigma_color, sigma_space):
+            # tap +o: the neighbour is the padded cell p + o; tap -o: the cell p - o
+            for w, v, (rr, cc) in (
+                (wf, vf, (rows, cols)),
+                (wb, vb, (_mirror(rows, r, H), _mirror(cols, r, W))),
+            ):
+                t = (v - x).mul_(v - y).mul_(w).mul_(a).mul_(k)  # a t_pq
+                centre.sub_(t)
+                gp[:, rr, cc].add_(t.add_(w * a))
+        return centre + _fold(gp, x, r), None, None, None
+
+
+def _mirror(s: slice, r: int, n: int) -> slice:
+    """The slice of offset ``-o`` given that of ``+o`` (both of length ``n``, pad ``r``)."""
+    start = 2 * r - s.start
+    return slice(start, start + n)
 
 
 def bilateral(x: Tensor, radius: int, sigma_color: float, sigma_space: float) -> Tensor:
     """Bilateral filter of ``(B, H, W)`` maps (see the module documentation)."""
     if torch.is_grad_enabled() and x.requires_grad:
-        return _Bilateral.apply(x, radius, sigma_color, sigma_space)
+        return _Bilateral.apply(x, radius, sigma_color, sigma_space)[0]
     return _forward(x, radius, sigma_color, sigma_space)[0]
 
 

@@ -102,7 +102,9 @@ def select(
     s3 = f.square(f.square(s2, 2), 2, is_max=False)  # close with the full 5x5
     s4 = torch.where(above(s3), f.median(s3), s3)
     top, _ = _top_mask(above(s4))
-    s5 = torch.where(~above(s4) & top, f.square(s4, 4), s4)  # full 9x9
+    empty = ~above(s4) & top
+    # a fill with nothing to fill changes nothing: skip its dilation
+    s5 = torch.where(empty, f.square(s4, 4), s4) if bool(empty.any()) else s4  # full 9x9
     valid5 = above(s5)
     top, first = _top_mask(valid5)
     if extrapolate:
@@ -112,6 +114,8 @@ def select(
         s7 = s5
     for _ in range(6):
         empty = dom.mask_below(s7).bool() & top
+        if not bool(empty.any()):
+            break  # nothing left to fill: the remaining passes change nothing
         s7 = torch.where(empty, f.square(s7, 2), s7)
     median_mask = above(s7) & top
     s7 = torch.where(median_mask, f.median(s7), s7)
