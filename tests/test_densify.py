@@ -244,11 +244,11 @@ DIAMOND_5 = [
     [0, 1, 1, 1, 0],
     [0, 0, 1, 0, 0],
 ]
-# an asymmetric element without its centre (OpenCV anchors it at the centre all the same)
+# an asymmetric element with holes (OpenCV anchors it at the centre all the same)
 ODD_5 = [
     [1, 0, 0, 0, 0],
     [0, 0, 1, 1, 0],
-    [1, 1, 0, 0, 1],
+    [1, 0, 1, 0, 1],
     [0, 0, 0, 1, 0],
     [0, 1, 1, 1, 1],
 ]
@@ -294,6 +294,24 @@ def test_any_kernel_matches_opencv(kernel: object) -> None:
     _assert_parity(out, depth, kernel=_kernel_array(kernel))
     tracked = dro.densify_depth(depth.clone().requires_grad_(), kernel=kernel)
     assert torch.equal(tracked.detach(), out)
+
+
+@settings(max_examples=25, deadline=None, derandomize=True)
+@given(
+    seed=st.integers(0, 2**16),
+    k=st.sampled_from([1, 3, 5, 7, 9]),
+    fill=st.sampled_from([0.2, 0.5, 0.9]),
+    H=st.integers(1, 24),
+    W=st.integers(1, 24),
+)
+def test_random_kernels_match_opencv(seed: int, k: int, fill: float, H: int, W: int) -> None:
+    """Any 0/1 element (with its centre) on any map size, against cv2.dilate's."""
+    rng = np.random.default_rng(seed)
+    kernel = (rng.random((k, k)) < fill).astype(np.uint8)
+    kernel[k // 2, k // 2] = 1
+    depth = sparse_maps(1, H, W, 0.2, seed)
+    out = dro.densify_depth(depth, kernel=torch.from_numpy(kernel))
+    _assert_parity(out, depth, kernel=kernel)
 
 
 @pytest.mark.parametrize("kernel", [("cross", 5), ODD_5])
@@ -420,7 +438,8 @@ def test_gradcheck_of_the_new_paths(preset: str, options: dict[str, object]) -> 
         (("ring", 5), "shape"),
         (("full", 4), "size"),
         ([[1, 1], [1, 1]], "k odd"),
-        ([[0, 0, 0], [0, 0, 0], [0, 0, 0]], "nonzero"),
+        ([[0, 0, 0], [0, 0, 0], [0, 0, 0]], "centre"),
+        ([[1, 1, 1], [1, 0, 1], [1, 1, 1]], "centre"),
         ([[0, 2, 0], [1, 1, 1], [0, 1, 0]], "0/1"),
         ("diamond", "kernel"),
         (5, "kernel"),

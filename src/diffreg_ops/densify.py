@@ -191,8 +191,9 @@ def _check_kernel(kernel: object) -> tuple[str, int] | tuple[tuple[int, ...], ..
         raise ValueError(f"kernel: expected a (k, k) array with k odd, got {tuple(k.shape)}")
     if k.dtype.is_complex or not bool(((k == 0) | (k == 1)).all()):
         raise ValueError("kernel: expected 0/1 (or bool) entries")
-    if not bool(k.any()):
-        raise ValueError("kernel: expected at least one nonzero entry")
+    if not bool(k[k.shape[0] // 2, k.shape[0] // 2]):
+        # without it a pixel near the border can be reached by no tap and get no value
+        raise ValueError("kernel: its centre must be 1 (as in every IP-Basic kernel)")
     return tuple(tuple(int(v) for v in row) for row in k.tolist())
 
 
@@ -448,7 +449,7 @@ def densify_depth(
         kernel: the first dilation's structuring element (IP-Basic's ``custom_kernel``):
             a named ``(shape, size)`` pair, shape ``"diamond"``, ``"cross"`` or ``"full"``
             and any odd size (:func:`structuring_element`), or a :math:`(k, k)` 0/1 tensor
-            with ``k`` odd, anchored at its centre.
+            with ``k`` odd and its centre 1, anchored at its centre.
         sigma_color: the bilateral blur's range sigma (metres; default 1.5).
         sigma_space: the bilateral blur's spatial sigma (pixels; default 2.0). The
             bilateral support is OpenCV's for ``d = 5``: the disc of radius 2.
