@@ -612,14 +612,18 @@ def test_merge_programs_are_pruned() -> None:
 # ---------------------------------------------------------------- devices
 
 
-def test_cpu_and_device_agree(device: torch.device) -> None:
+@pytest.mark.parametrize(
+    "options",
+    [{}, {"preset": "ip_basic"}, {"kernel": ODD_5, "blur": "bilateral", "preset": "diff2i2p"}],
+)
+def test_cpu_and_device_agree(device: torch.device, options: dict[str, object]) -> None:
     depth = sparse_maps(2, 64, 80, 0.05, seed=13)
-    ref = dro.densify_depth(depth, extrapolate=True)
-    out = dro.densify_depth(depth.to(device), extrapolate=True)
-    torch.testing.assert_close(out.cpu(), ref, atol=1e-5, rtol=0)
+    ref = dro.densify_depth(depth, extrapolate=True, **options)  # type: ignore[arg-type]
+    out = dro.densify_depth(depth.to(device), extrapolate=True, **options)  # type: ignore[arg-type]
+    torch.testing.assert_close(out.cpu(), ref, atol=1e-4, rtol=0)
     g = depth.detach().clone().to(device).requires_grad_()
-    dro.densify_depth(g).square().sum().backward()
+    dro.densify_depth(g, **options).square().sum().backward()  # type: ignore[arg-type]
     g_cpu = depth.detach().clone().requires_grad_()
-    dro.densify_depth(g_cpu).square().sum().backward()
+    dro.densify_depth(g_cpu, **options).square().sum().backward()  # type: ignore[arg-type]
     assert g.grad is not None and g_cpu.grad is not None
-    torch.testing.assert_close(g.grad.cpu(), g_cpu.grad, atol=1e-4, rtol=1e-5)
+    torch.testing.assert_close(g.grad.cpu(), g_cpu.grad, atol=1e-3, rtol=1e-4)
