@@ -484,7 +484,21 @@ def densify_depth(
     return _pipeline(depth, opts, track=False).out
 
 
-class DepthDensifier(nn.Module):
+class _Densifier(nn.Module):
+    """A densification function as a module holding its checked options."""
+
+    _opts: NamedTuple
+
+    @property
+    def options(self) -> dict[str, Any]:
+        """The keyword options passed to the function (every one resolved)."""
+        return self._opts._asdict()
+
+    def extra_repr(self) -> str:
+        return ", ".join(f"{k}={v!r}" for k, v in self.options.items())
+
+
+class DepthDensifier(_Densifier):
     """:func:`densify_depth` as a module holding its options.
 
     Args:
@@ -522,17 +536,9 @@ class DepthDensifier(nn.Module):
             max_depth, preset, blur, sigma, extrapolate, kernel, sigma_color, sigma_space
         )
 
-    @property
-    def options(self) -> dict[str, Any]:
-        """The keyword options passed to :func:`densify_depth` (every one resolved)."""
-        return self._opts._asdict()
-
     def forward(self, depth: torch.Tensor) -> torch.Tensor:
-        """Densify ``depth`` :math:`(B, 1, H, W)`; returns :math:`(B, 1, H, W)`."""
+        """:func:`densify_depth` of ``depth`` :math:`(B, 1, H, W)` with these options."""
         return densify_depth(depth, **self.options)
-
-    def extra_repr(self) -> str:
-        return ", ".join(f"{k}={v!r}" for k, v in self.options.items())
 
 
 # ---------------------------------------------------------------- fill_in_multiscale
@@ -716,7 +722,7 @@ def densify_depth_multiscale(
     return torch.where(v.detach() > thr, opts.max_depth - v, v).unsqueeze(1)
 
 
-class MultiscaleDepthDensifier(nn.Module):
+class MultiscaleDepthDensifier(_Densifier):
     """:func:`densify_depth_multiscale` as a module holding its options (the same keyword
     arguments and defaults).
 
@@ -753,14 +759,6 @@ class MultiscaleDepthDensifier(nn.Module):
             sigma_space,
         )
 
-    @property
-    def options(self) -> dict[str, Any]:
-        """The keyword options passed to :func:`densify_depth_multiscale`."""
-        return self._opts._asdict()
-
     def forward(self, depth: torch.Tensor) -> torch.Tensor:
-        """Densify ``depth`` :math:`(B, 1, H, W)`; returns :math:`(B, 1, H, W)`."""
+        """:func:`densify_depth_multiscale` of ``depth`` :math:`(B, 1, H, W)`."""
         return densify_depth_multiscale(depth, **self.options)
-
-    def extra_repr(self) -> str:
-        return ", ".join(f"{k}={v!r}" for k, v in self.options.items())
