@@ -114,8 +114,12 @@ def descent(
     size: tuple[int, int],
     exact: bool = False,
     draws: int = 1,
+    fixed: bool = False,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-    """RRE (deg) and RTE (m) before and after ``steps`` CSD steps: four (B,) tensors."""
+    """RRE (deg) and RTE (m) before and after ``steps`` CSD steps: four (B,) tensors.
+
+    ``fixed`` reuses the same ``draws`` draws of ``(t, eps)`` at every step, so that the
+    descent minimises one fixed sample of the residual (the one the ranking compares)."""
     B = batch.image.shape[0]
     g = torch.Generator().manual_seed(seed)
     R0, t0 = perturb(batch.R, batch.t, deg, cm, _unit(g, B), _unit(g, B))
@@ -125,6 +129,8 @@ def descent(
     latents = to_latents(batch.image).repeat_interleave(draws, 0)
     gen = torch.Generator().manual_seed(seed + 1)
     for _ in range(steps):
+        if fixed:
+            gen = torch.Generator().manual_seed(seed + 1)
         R = dro.axis_angle_to_matrix(w) @ R0
         depth = dro.render_depth(batch.points, R, t0 + dt, batch.K, size, gradient=gradient)
         depth = depth.repeat_interleave(draws, 0)
@@ -188,6 +194,7 @@ def main() -> None:
     ap.add_argument("--weighting", default="sds")
     ap.add_argument("--steps", type=int, default=100, help="descent steps (0: no descent)")
     ap.add_argument("--step-draws", type=int, default=4, help="(t, eps) draws per step")
+    ap.add_argument("--fixed-draws", action="store_true", help="the same step draws at every step")
     ap.add_argument("--start-deg", type=float, default=3.0)
     ap.add_argument("--start-cm", type=float, default=10.0)
     ap.add_argument("--lr-rot", type=float, default=2e-3, help="Adam lr, radians")
@@ -258,6 +265,7 @@ def main() -> None:
                 size=size,
                 exact=kind == "exact",
                 draws=args.step_draws,
+                fixed=args.fixed_draws,
             )
             for i, b in enumerate(batches)
         ]
@@ -275,6 +283,7 @@ def main() -> None:
         report[f"descent_{mode}"] = {
             "steps": args.steps,
             "step_draws": args.step_draws,
+            "fixed_draws": args.fixed_draws,
             "lowered": better,
             "rre_before": rre0.median().item(),
             "rre_after": rre1.median().item(),
