@@ -509,7 +509,7 @@ def test_gradient_routes_to_the_selected_pixel() -> None:
 def test_grad_mode_does_not_change_the_value() -> None:
     for dtype in (torch.float32, torch.float64):
         depth = sparse_maps(2, 45, 60, 0.07, seed=6, dtype=dtype)
-        for preset in ("freereg", "diff2i2p"):
+        for preset in ("freereg", "ip_basic", "diff2i2p"):
             plain = dro.densify_depth(depth, preset=preset, extrapolate=True)
             tracked = dro.densify_depth(
                 depth.clone().requires_grad_(), preset=preset, extrapolate=True
@@ -532,7 +532,7 @@ def test_batched_equals_per_image() -> None:
 
 def test_empty_maps_give_empty_maps(dtype: torch.dtype) -> None:
     zeros = torch.zeros(2, 1, 17, 23, dtype=dtype)
-    for preset in ("freereg", "diff2i2p"):
+    for preset in ("freereg", "ip_basic", "diff2i2p"):
         assert torch.equal(dro.densify_depth(zeros, preset=preset, extrapolate=True), zeros)
     assert dro.densify_depth(torch.zeros(0, 1, 5, 5)).shape == (0, 1, 5, 5)
     g = zeros.clone().requires_grad_()

@@ -31,6 +31,7 @@ from typing import Any
 import torch
 import torch.nn.functional as F
 
+from . import _morphology as mo
 from ._morphology import reflect101
 
 __all__: list[str] = []
@@ -175,6 +176,25 @@ def _mirror(s: slice, r: int, n: int) -> slice:
     """The slice of offset ``-o`` given that of ``+o`` (both of length ``n``, pad ``r``)."""
     start = 2 * r - s.start
     return slice(start, start + n)
+
+
+def stage_bilateral(
+    radius: int, sigma_color: float, sigma_space: float, max_depth: float
+) -> mo.BandFn:
+    """The filter as a banded stage of :mod:`diffreg_ops._morphology` (halo ``radius``,
+    border ``"reflect"``), followed by IP-Basic's inversion back: the no-gradient path of
+    the bilateral presets, without a pass of its own."""
+
+    def fn(x: Tensor, out: Tensor, domain: mo.Domain, ws: mo.Scratch | mo.NoScratch) -> None:
+        r = radius
+        num = x[r:-r, r:-r].clone()
+        den = torch.ones_like(num)
+        for (wf, vf, wb, vb), _ in _pairs(x[None], r, sigma_color, sigma_space):
+            num.addcmul_(wf[0], vf[0]).addcmul_(wb[0], vb[0])
+            den.add_(wf[0]).add_(wb[0])
+        mo.invert(num.div_(den), max_depth, domain, ws, out)
+
+    return fn
 
 
 def bilateral(x: Tensor, radius: int, sigma_color: float, sigma_space: float) -> Tensor:

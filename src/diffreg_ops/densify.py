@@ -74,7 +74,7 @@ from torch import nn
 
 from . import _morphology as mo
 from . import _multiscale as ms
-from ._bilateral import bilateral
+from ._bilateral import bilateral, stage_bilateral
 from ._checks import check_choice, check_float, check_shape
 
 __all__ = [
@@ -258,8 +258,9 @@ def _taps(opts: _Options) -> tuple[float, float, float] | None:
 
 
 def _stages(opts: _Options, final: bool) -> tuple[list[mo.Stage], mo.Stage, mo.Stage | None, str]:
-    """(stages up to the fill, the median, the Gaussian blur (with the final inversion when
-    ``final``; None for the other blurs), the extrapolation's border)."""
+    """(stages up to the fill, the median, the blur (with the final inversion when
+    ``final``; None for no blur, and for the bilateral blur of the tracked path), the
+    extrapolation's border)."""
     kernel = _kernel_mask(opts.kernel)
     if opts.preset in ("freereg", "ip_basic"):
         pre = [
@@ -279,7 +280,10 @@ def _stages(opts: _Options, final: bool) -> tuple[list[mo.Stage], mo.Stage, mo.S
         median = mo.Stage(mo.median_band, 2, "zero", even=True)
         pad = "zero"
     if opts.blur == "bilateral":
-        return pre, median, None, pad
+        if not final:  # the tracked path blurs with autograd
+            return pre, median, None, pad
+        fn = stage_bilateral(_BILATERAL_RADIUS, opts.sigma_color, opts.sigma_space, opts.max_depth)
+        return pre, median, mo.Stage(fn, _BILATERAL_RADIUS, "reflect"), pad
     blur = mo.stage_blur(_taps(opts), opts.max_depth if final else None)
     return pre, median, mo.Stage(blur, 2, "reflect"), pad
 
@@ -375,10 +379,9 @@ class _Selected(torch.autograd.Function):
 
 def _bilateral_fill(depth: torch.Tensor, opts: _Options, track: bool) -> torch.Tensor:
     """Steps 1-6, then the bilateral blur on every pixel and the inversion back."""
-    if track:
-        m = _Selected.apply(depth, opts)[0]
-    else:
-        m = _pipeline(depth, opts, track=False).out
+    if not track:  # the blur and the inversion run as the pipeline's last stage
+        return _pipeline(depth, opts, track=False).out
+    m = _Selected.apply(depth, opts)[0]
     z = bilateral(m, _BILATERAL_RADIUS, opts.sigma_color, opts.sigma_space)
     inverted = z.detach() > mo.float_domain(z.dtype, _THRESHOLD).threshold
     return torch.where(inverted, opts.max_depth - z, z).unsqueeze(1)
