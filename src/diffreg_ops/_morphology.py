@@ -800,23 +800,22 @@ def stage_blur(taps: tuple[float, float, float] | None, max_depth: float | None)
 
 
 def blur_adjoint(g: Tensor, taps: tuple[float, float, float]) -> Tensor:
-    """Adjoint of the reflect-101 padded separable blur on ``(B, H, W)`` maps."""
+    """Adjoint of the reflect-101 padded separable blur on ``(B, H, W)`` maps: spread each
+    pixel's gradient over the padded map's taps, then fold the padding back."""
     H, W = g.shape[-2:]
-    rows = torch.tensor([reflect101(i, H) for i in range(-2, H + 2)], device=g.device)
-    cols = torch.tensor([reflect101(i, W) for i in range(-2, W + 2)], device=g.device)
     k0, k1, k2 = taps
-
-    def line_t(y: Tensor, dim: int, idx: Tensor) -> Tensor:
-        L = y.shape[dim]
-        shape = list(y.shape)
-        shape[dim] = L + 4
-        full = y.new_zeros(shape)
-        for a, k in ((0, k0), (1, k1), (2, k2), (3, k1), (4, k0)):
-            full.narrow(dim, a, L).add_(y, alpha=k)
-        shape[dim] = L
-        return y.new_zeros(shape).index_add_(dim, idx, full)
-
-    return line_t(line_t(g, -2, rows), -1, cols)
+    full = g.new_zeros(g.shape[0], H + 4, W + 4)
+    rows = g.new_zeros(g.shape[0], H, W + 4)
+    for a, k in ((0, k0), (1, k1), (2, k2), (3, k1), (4, k0)):
+        rows[:, :, a : a + W].add_(g, alpha=k)
+    for a, k in ((0, k0), (1, k1), (2, k2), (3, k1), (4, k0)):
+        full[:, a : a + H, :].add_(rows, alpha=k)
+    if H > 2 and W > 2:  # torch's reflection pad is reflect-101
+        return torch.ops.aten.reflection_pad2d_backward(full[:, None], g[:, None], [2] * 4)[:, 0]
+    ri = torch.tensor([reflect101(i, H) for i in range(-2, H + 2)], device=g.device)
+    ci = torch.tensor([reflect101(i, W) for i in range(-2, W + 2)], device=g.device)
+    folded = g.new_zeros(g.shape[0], H, W + 4).index_add_(1, ri, full)
+    return g.new_zeros(g.shape).index_add_(2, ci, folded)
 
 
 # ------------------------------------------------------------------ extrapolation
