@@ -166,9 +166,10 @@ class _Bilateral(torch.autograd.Function):
                 (wf, vf, (rows, cols)),
                 (wb, vb, (_mirror(rows, r, H), _mirror(cols, r, W))),
             ):
-                t = (v - x).mul_(v - y).mul_(w).mul_(a).mul_(k)  # a t_pq
-                centre.sub_(t)
-                gp[:, rr, cc].add_(t.add_(w * a))
+                u = w * a
+                d = (v - x).mul_(v - y)  # a t_pq = k u d
+                centre.addcmul_(d, u, value=-k)
+                gp[:, rr, cc].addcmul_(d, u, value=k).add_(u)
         return centre + _fold(gp, x, r), None, None, None
 
 
