@@ -27,10 +27,10 @@ from diffreg_ops.models import (
 )
 from diffreg_ops.models.train_prior import prior_examples
 
-# the ranking test: the CSD t range of the measurement (docs/csd.rst: 80 % of 100 held-out
+# the ranking test: the CSD t range of the measurement (docs/csd.rst: 89 % of 100 held-out
 # pairs ranked right at 5 deg / 20 cm) and its CI-sized bar
 RANK_T_RANGE = (0.02, 0.5)
-RANK_MIN_RIGHT = 6  # of 8; chance gives 4 (14 % odds of >= 6); 7 with the shipped prior
+RANK_MIN_RIGHT = 6  # of 8; chance gives 4 (14 % odds of >= 6); 8 with the shipped prior
 
 TINY = PriorConfig(
     image_size=(24, 32),
