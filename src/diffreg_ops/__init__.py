@@ -24,13 +24,8 @@ from .csd import (
 )
 from .csd_prior import DiffusersControlNetPrior
 from .dct import DeformableCorrespondenceTuning, deformable_correspondence_tuning
-from .densify import (
-    DepthDensifier,
-    MultiscaleDepthDensifier,
-    densify_depth,
-    densify_depth_multiscale,
-    structuring_element,
-)
+from .densify import DepthDensifier, densify_depth, structuring_element
+from .densify_multiscale import MultiscaleDepthDensifier, densify_depth_multiscale
 from .losses import (
     CircleLoss,
     CoarseCircleLoss,

@@ -3,7 +3,7 @@
 Every step up to the last median is a selection, so, as in :mod:`diffreg_ops.densify`, the
 tracked run applies the same code to int64 keys (value order code, source index) and
 decodes the sources at the end; the blur and the inversion back are plain differentiable
-ops in :func:`diffreg_ops.densify.densify_depth_multiscale`. Filters reuse the banded
+ops in :func:`diffreg_ops.densify_multiscale.densify_depth_multiscale`. Filters reuse the banded
 stages of :mod:`diffreg_ops._morphology` (OpenCV's borders: morphology ignores outside
 pixels, the median replicates); masks use ``torch.where``, simpler than exact blends here.
 """
