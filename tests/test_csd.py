@@ -386,6 +386,103 @@ def test_bad_options_and_shapes_raise_naming_the_argument() -> None:
         dro.control_side_score_distillation(z, d, lambda z, t, c: z[:, :1], ab)
 
 
+# ---------------------------------------------------------------- jacobian="full"
+
+
+class ControlledPrior:
+    """eps_hat = eps + tanh(k * pool(control)) * coef: recovers eps, adds a smooth function
+    of the control image (so the exact gradient wrt depth exists and is not zero)."""
+
+    def __init__(self, clean: torch.Tensor, alphas_cumprod: torch.Tensor, coef: torch.Tensor):
+        self.clean, self.ab, self.coef = clean, alphas_cumprod, coef
+
+    def __call__(self, z_t: torch.Tensor, t: torch.Tensor, control: torch.Tensor) -> torch.Tensor:
+        ab = self.ab.to(z_t)[t].view(-1, 1, 1, 1)
+        eps = (z_t - ab.sqrt() * self.clean) / (1.0 - ab).sqrt()
+        pooled = F.adaptive_avg_pool2d(control[:, :1], tuple(z_t.shape[-2:]))
+        return eps + torch.tanh(3.0 * pooled) * self.coef
+
+
+def _denoising_error(latents, depth, prior, ab, mask, seed, **kw) -> torch.Tensor:
+    """sum_b w_b / 2 ||m (eps_hat - eps)||^2 for the draws of ``seed`` (from the outputs)."""
+    out = dro.control_side_score_distillation(
+        latents, depth, prior, ab, mask=mask, generator=torch.Generator().manual_seed(seed), **kw
+    )
+    return (0.5 * out.weights * out.residual_norm.square()).sum()
+
+
+def test_full_jacobian_is_the_exact_gradient_of_the_denoising_error(dtype, device) -> None:
+    g0 = torch.Generator().manual_seed(3)
+    B, C, h, w = 2, 4, 5, 6
+    latents = torch.randn(B, C, h, w, generator=g0, dtype=dtype).to(device)
+    coef = torch.randn(B, C, h, w, generator=g0, dtype=dtype).to(device)
+    depth = (1.0 + 4.0 * torch.rand(B, 1, 10, 12, generator=g0, dtype=dtype)).to(device)
+    depth[:, :, :3, :3] = 0.0
+    mask = depth > 0
+    ab = sd_alphas_cumprod(dtype)
+    prior = ControlledPrior(latents, ab, coef)
+    kw = {"depth_to_control": lambda d: dro.depth_control_image(d, size=(h, w))}
+    x = depth.clone().requires_grad_()
+    out = dro.control_side_score_distillation(
+        latents, x, prior, ab, mask=mask, generator=torch.Generator().manual_seed(5),
+        jacobian="full", **kw,
+    )  # fmt: skip
+    out.loss.backward()
+    assert x.grad is not None and out.grad.shape == depth.shape
+    torch.testing.assert_close(x.grad, out.grad)
+    assert (x.grad[:, :, :3, :3] == 0).all() and x.grad.abs().sum() > 0
+    # autograd of the explicit error, through control image and prior
+    ref = depth.clone().requires_grad_()
+    t = out.timesteps
+    abt = ab.to(device)[t].to(dtype).view(B, 1, 1, 1)
+    delta = torch.tanh(3.0 * F.adaptive_avg_pool2d(kw["depth_to_control"](ref)[:, :1], (h, w)))
+    m = F.adaptive_avg_pool2d(mask.to(dtype), (h, w))
+    loss = (0.5 * (1 - abt) * (m * delta * coef).square()).sum()
+    (g_ref,) = torch.autograd.grad(loss, ref)
+    torch.testing.assert_close(x.grad, g_ref * mask, **tol(dtype))
+    if dtype == torch.float64:  # central differences of the same draws, along valid pixels
+        v = torch.randn(depth.shape, generator=g0, dtype=dtype).to(device) * mask
+        e = 1e-6
+        fd = (
+            _denoising_error(latents, depth + e * v, prior, ab, mask, 5, **kw)
+            - _denoising_error(latents, depth - e * v, prior, ab, mask, 5, **kw)
+        ) / (2 * e)
+        torch.testing.assert_close((x.grad * v).sum(), fd, atol=1e-7, rtol=1e-6)
+
+
+def test_full_jacobian_forms_no_parameter_gradient_and_skip_ignores_the_control() -> None:
+    conv = torch.nn.Conv2d(4, 4, 3, padding=1)
+    ctrl = torch.nn.Conv2d(3, 4, 3, padding=1)
+    pred = lambda z, t, c: conv(z) + ctrl(F.adaptive_avg_pool2d(c, z.shape[-2:]))
+    latents = torch.randn(2, 4, 8, 8)
+    depth = (0.5 + torch.rand(2, 1, 16, 16)).requires_grad_()
+    ab = sd_alphas_cumprod(torch.float32)
+    csd = dro.ControlSideScoreDistillation(pred, ab, jacobian="full")
+    assert "jacobian='full'" in repr(csd)
+    out = csd(latents, depth, generator=torch.Generator().manual_seed(0))
+    out.loss.backward()
+    assert depth.grad is not None and torch.isfinite(depth.grad).all()
+    assert depth.grad.abs().sum() > 0
+    assert all(p.grad is None for p in (*conv.parameters(), *ctrl.parameters()))
+    # the same draws without the Jacobian: another gradient, at latent size
+    skip = dro.control_side_score_distillation(
+        latents, depth, pred, ab, generator=torch.Generator().manual_seed(0)
+    )
+    torch.testing.assert_close(skip.residual_norm, out.residual_norm)
+    assert skip.grad.shape == (2, 1, 8, 8)
+
+
+def test_full_jacobian_rejects_a_prior_without_autograd() -> None:
+    ab = sd_alphas_cumprod(torch.float32)
+    z, d = torch.zeros(2, 4, 4, 4), torch.ones(2, 1, 8, 8)
+    with pytest.raises(ValueError, match="jacobian: expected one of 'skip', 'full', got"):
+        dro.ControlSideScoreDistillation(lambda z, t, c: z, ab, jacobian="exact")
+    with pytest.raises(ValueError, match='jacobian="full": the noise prediction does not'):
+        dro.control_side_score_distillation(
+            z, d, lambda z, t, c: torch.zeros_like(z), ab, jacobian="full"
+        )
+
+
 # ---------------------------------------------------------------- the control image
 
 

@@ -10,11 +10,15 @@ On held-out pairs (never trained on), with the learned prior
    (per pair; 5 deg goes with 20 cm). A pair is ranked right when the truth's norm is the
    lower one.
 2. **Descent.** From a perturbation of ``--start-deg`` / ``--start-cm``, the pose is refined
-   by CSD alone (Adam on the six pose parameters, ``--step-draws`` new ``(t, eps)`` draws at
-   every step), the CSD gradient reaching the pose through :func:`diffreg_ops.render_depth`
-   with ``gradient="warp"`` (all six DOF) or ``"z"`` (the release's z-buffer gradient);
-   ``exact`` replaces CSD's injected residual by the true gradient of the same denoising
-   error, back-propagated through the prior (no Jacobian skipped).
+   by CSD alone (``--step-draws`` new ``(t, eps)`` draws at every step), the CSD gradient
+   reaching the pose through :func:`diffreg_ops.render_depth` with ``gradient="warp"`` (all
+   six DOF) or ``"z"`` (the release's z-buffer gradient). ``csd`` is CSD's injected residual
+   (the Jacobian of the prior skipped); ``exact`` is the true gradient of the same denoising
+   error, back-propagated through the prior; ``random`` steps along random directions (the
+   baseline: what a gradient without information does). The optimiser is ``ngd`` (the
+   default: steps of ``--eta`` pose-error units, 1 deg = 4 cm, along the normalised
+   gradient, shrinking by ``--decay`` every step) or ``adam``. Also reported: the cosine
+   between the first step's descent direction and the direction to the truth.
 
 Writes a table to stdout, and with ``--png`` a plot of the ranking curve::
 
@@ -39,6 +43,7 @@ from diffreg_ops.models import load_trained_prior
 from diffreg_ops.models.train import PreparedPairs, _float32
 
 LADDER = (0.5, 1.0, 2.0, 3.0, 5.0, 7.5, 10.0)  # degrees; translation 4 cm per degree
+CM_PER_DEG_UNITS = 25.0  # metres -> pose-error units: 1 deg is worth 4 cm
 
 
 def _unit(g: torch.Generator, n: int) -> torch.Tensor:
@@ -82,21 +87,38 @@ def ranking(
     return torch.stack(rows, 1)
 
 
-def denoising_loss(
-    csd: Any, latents: torch.Tensor, depth: torch.Tensor, generator: torch.Generator
+def _step_direction(
+    csd: Any,
+    latents: torch.Tensor,
+    batch: Any,
+    R0: torch.Tensor,
+    t0: torch.Tensor,
+    w: torch.Tensor,
+    dt: torch.Tensor,
+    *,
+    kind: str,
+    gradient: str,
+    draws: int,
+    gen: torch.Generator,
+    size: tuple[int, int],
 ) -> torch.Tensor:
-    """The same residual as CSD, but its exact gradient: ``sum_b w(t) ||eps_hat - eps||^2 / 2``
-    back-propagated through the prior and the control image (no Jacobian skipped)."""
-    B = latents.shape[0]
-    T = csd.alphas_cumprod.shape[0]
-    lo, hi = (min(max(round(f * T), 0), T - 1) for f in csd.t_range)
-    t = torch.randint(lo, hi + 1, (B,), generator=generator)
-    eps = torch.randn(latents.shape, generator=generator, dtype=latents.dtype)
-    ab = csd.alphas_cumprod[t].view(B, 1, 1, 1)
-    z_t = ab.sqrt() * latents + (1 - ab).sqrt() * eps
-    control = dro.depth_control_image(depth, size=tuple(latents.shape[-2:]))
-    eps_hat = csd.noise_predictor(z_t, t, control)
-    return 0.5 * ((1 - ab) * (eps_hat - eps).square()).sum()
+    """(B, 6) minus the gradient wrt ``(w, dt)`` in pose-error units (deg, 4 cm); for
+    ``random``, a random direction."""
+    B = w.shape[0]
+    if kind == "random":
+        return torch.randn(B, 6, generator=gen)
+    w = w.detach().requires_grad_(True)
+    dt = dt.detach().requires_grad_(True)
+    R = dro.axis_angle_to_matrix(w) @ R0
+    depth = dro.render_depth(batch.points, R, t0 + dt, batch.K, size, gradient=gradient)
+    depth = depth.repeat_interleave(draws, 0)
+    # exact: the whole image's residual, back-propagated through the prior (``csd`` is the
+    # op with jacobian="full"); csd: the injected residual on the rendered pixels
+    mask = torch.ones_like(depth) if kind == "exact" else None
+    loss = csd(latents, depth, mask=mask, generator=gen).loss
+    gw, gt = torch.autograd.grad(loss, (w, dt))
+    # the gradient wrt coordinates (w in deg, dt in units of 4 cm) is (gw pi / 180, gt / 25)
+    return -torch.cat([gw * (math.pi / 180.0), gt / CM_PER_DEG_UNITS], 1)
 
 
 def descent(
@@ -107,47 +129,73 @@ def descent(
     deg: float,
     cm: float,
     steps: int,
-    lr_rot: float,
-    lr_t: float,
+    kind: str,
     gradient: str,
     seed: int,
     size: tuple[int, int],
-    exact: bool = False,
+    optimizer: str = "ngd",
+    eta: float = 0.4,
+    decay: float = 0.9,
+    lr_rot: float = 2e-3,
+    lr_t: float = 5e-3,
     draws: int = 1,
     fixed: bool = False,
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-    """RRE (deg) and RTE (m) before and after ``steps`` CSD steps: four (B,) tensors.
+) -> tuple[torch.Tensor, ...]:
+    """RRE (deg) and RTE (m) before and after ``steps`` CSD steps, and the cosine between
+    the first descent direction and the direction to the truth: five (B,) tensors.
 
-    ``fixed`` reuses the same ``draws`` draws of ``(t, eps)`` at every step, so that the
-    descent minimises one fixed sample of the residual (the one the ranking compares)."""
+    ``ngd``: ``x <- x + eta decay^k d / |d|`` in pose-error units (w in degrees, dt in
+    units of 4 cm), ``d`` the step direction; ``adam``: Adam on ``(w, dt)`` with the
+    learning rates ``lr_rot`` (radians) and ``lr_t`` (metres). ``fixed`` reuses the same
+    ``draws`` draws of ``(t, eps)`` at every step, so that the descent minimises one fixed
+    sample of the residual (the one the ranking compares)."""
     B = batch.image.shape[0]
     g = torch.Generator().manual_seed(seed)
-    R0, t0 = perturb(batch.R, batch.t, deg, cm, _unit(g, B), _unit(g, B))
+    axis, dirs = _unit(g, B), _unit(g, B)
+    R0, t0 = perturb(batch.R, batch.t, deg, cm, axis, dirs)
+    to_truth = -torch.cat([axis * deg, dirs * cm / 100.0 * CM_PER_DEG_UNITS], 1)
     w = torch.zeros(B, 3, requires_grad=True)
     dt = torch.zeros(B, 3, requires_grad=True)
     opt = torch.optim.Adam([{"params": [w], "lr": lr_rot}, {"params": [dt], "lr": lr_t}])
     latents = to_latents(batch.image).repeat_interleave(draws, 0)
     gen = torch.Generator().manual_seed(seed + 1)
-    for _ in range(steps):
+    cosine = torch.zeros(B)
+    for k in range(steps):
         if fixed:
             gen = torch.Generator().manual_seed(seed + 1)
-        R = dro.axis_angle_to_matrix(w) @ R0
-        depth = dro.render_depth(batch.points, R, t0 + dt, batch.K, size, gradient=gradient)
-        depth = depth.repeat_interleave(draws, 0)
-        if exact:
-            loss = denoising_loss(csd, latents, depth, gen)
-        else:
-            loss = csd(latents, depth, generator=gen).loss
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
+        d = _step_direction(
+            csd,
+            latents,
+            batch,
+            R0,
+            t0,
+            w,
+            dt,
+            kind=kind,
+            gradient=gradient,
+            draws=draws,
+            gen=gen,
+            size=size,
+        )
+        if k == 0:
+            cosine = torch.nn.functional.cosine_similarity(d, to_truth, dim=1)
+        if optimizer == "adam":
+            opt.zero_grad()
+            w.grad = -d[:, :3] * (math.pi / 180.0)
+            dt.grad = -d[:, 3:] / CM_PER_DEG_UNITS
+            opt.step()
+            continue
+        step = eta * decay**k * d / d.norm(dim=1, keepdim=True).clamp_min(1e-30)
+        with torch.no_grad():
+            w += step[:, :3] * (math.pi / 180.0)
+            dt += step[:, 3:] / CM_PER_DEG_UNITS
     with torch.no_grad():
         R1, t1 = dro.axis_angle_to_matrix(w) @ R0, t0 + dt
 
     def err(R: torch.Tensor, t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         return relative_rotation_error(R, batch.R), relative_translation_error(t, batch.t)
 
-    return (*err(R0, t0), *err(R1, t1))
+    return (*err(R0, t0), *err(R1, t1), cosine)
 
 
 def plot(path: Path, ladder: tuple[float, ...], med: list[float], frac: list[float]) -> None:
@@ -192,19 +240,23 @@ def main() -> None:
     ap.add_argument("--draws", type=int, default=16)
     ap.add_argument("--t-range", type=float, nargs=2, default=(0.02, 0.5))
     ap.add_argument("--weighting", default="sds")
-    ap.add_argument("--steps", type=int, default=100, help="descent steps (0: no descent)")
-    ap.add_argument("--step-draws", type=int, default=4, help="(t, eps) draws per step")
+    ap.add_argument("--steps", type=int, default=12, help="descent steps (0: no descent)")
+    ap.add_argument("--step-draws", type=int, default=8, help="(t, eps) draws per step")
     ap.add_argument("--fixed-draws", action="store_true", help="the same step draws at every step")
     ap.add_argument("--start-deg", type=float, default=3.0)
     ap.add_argument("--start-cm", type=float, default=10.0)
+    ap.add_argument("--optimizer", choices=("ngd", "adam"), default="ngd")
+    ap.add_argument("--eta", type=float, default=0.4, help="ngd first step, pose-error units")
+    ap.add_argument("--decay", type=float, default=0.9, help="ngd step decay per step")
     ap.add_argument("--lr-rot", type=float, default=2e-3, help="Adam lr, radians")
     ap.add_argument("--lr-t", type=float, default=5e-3, help="Adam lr, metres")
     ap.add_argument(
         "--modes",
         nargs="+",
-        default=["csd:warp", "csd:z", "exact:warp"],
-        help="descents: csd (the injected residual) or exact (the residual's true gradient, "
-        "through the prior), with render_depth's warp or z gradient",
+        default=["exact:warp", "exact:z", "csd:warp", "csd:z", "random:warp"],
+        help="descents: csd (the injected residual), exact (the residual's true gradient, "
+        "through the prior) or random (random directions), with render_depth's warp or z "
+        "gradient",
     )
     ap.add_argument("--num-points", type=int, default=2048)
     ap.add_argument("--png", default=None)
@@ -213,9 +265,13 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     prior, to_latents, alphas = load_trained_prior(args.prior)
-    csd = dro.ControlSideScoreDistillation(
-        prior, alphas, t_range=tuple(args.t_range), weighting=args.weighting
-    )
+    ops = {
+        jac: dro.ControlSideScoreDistillation(
+            prior, alphas, t_range=tuple(args.t_range), weighting=args.weighting, jacobian=jac
+        )
+        for jac in ("skip", "full")
+    }
+    csd = ops["skip"]
     data = PreparedPairs(MatrDataset(args.root, args.split, image_scale=1.0), args.num_points, 1)
     n = len(data) if args.pairs <= 0 else min(args.pairs, len(data))
     batches = [
@@ -252,36 +308,41 @@ def main() -> None:
         t0 = time.perf_counter()
         errs = [
             descent(
-                csd,
+                ops["full" if kind == "exact" else "skip"],
                 to_latents,
                 b,
                 deg=args.start_deg,
                 cm=args.start_cm,
                 steps=args.steps,
-                lr_rot=args.lr_rot,
-                lr_t=args.lr_t,
+                kind=kind,
                 gradient=gradient,
                 seed=31 * i,
                 size=size,
-                exact=kind == "exact",
+                optimizer=args.optimizer,
+                eta=args.eta,
+                decay=args.decay,
+                lr_rot=args.lr_rot,
+                lr_t=args.lr_t,
                 draws=args.step_draws,
                 fixed=args.fixed_draws,
             )
             for i, b in enumerate(batches)
         ]
-        rre0, rte0, rre1, rte1 = (torch.cat([e[k] for e in errs]) for k in range(4))
+        rre0, rte0, rre1, rte1, cos = (torch.cat([e[k] for e in errs]) for k in range(5))
         # pose error as one number: RRE in degrees + RTE in units of 4 cm per degree
-        before, after = rre0 + rte0 * 25.0, rre1 + rte1 * 25.0
+        before, after = rre0 + rte0 * CM_PER_DEG_UNITS, rre1 + rte1 * CM_PER_DEG_UNITS
         better = (after < before).float().mean().item()
         sec = time.perf_counter() - t0
         print(
-            f"descent {mode}, {args.steps} steps ({sec:.0f} s): "
+            f"descent {mode}, {args.optimizer}, {args.steps} steps ({sec:.0f} s): "
             f"lowered the pose error on {100 * better:.1f}% of pairs; median RRE "
             f"{rre0.median():.2f} -> {rre1.median():.2f} deg, RTE {100 * rte0.median():.1f} -> "
-            f"{100 * rte1.median():.1f} cm"
+            f"{100 * rte1.median():.1f} cm; first step towards the truth: cosine mean "
+            f"{cos.mean():.2f}, > 0 on {100 * (cos > 0).float().mean():.0f}% of pairs"
         )
         report[f"descent_{mode}"] = {
             "steps": args.steps,
+            "optimizer": args.optimizer,
             "step_draws": args.step_draws,
             "fixed_draws": args.fixed_draws,
             "lowered": better,
@@ -289,6 +350,8 @@ def main() -> None:
             "rre_after": rre1.median().item(),
             "rte_before": rte0.median().item(),
             "rte_after": rte1.median().item(),
+            "cosine_mean": cos.mean().item(),
+            "cosine_positive": (cos > 0).float().mean().item(),
         }
     if args.json:
         Path(args.json).write_text(json.dumps(report, indent=2) + "\n")

@@ -10,7 +10,9 @@ score-distillation residual
 
 is injected as the gradient of the depth map resized to the latent size, skipping the
 Jacobian of the UNet and the ControlNet (score distillation sampling, Poole et al. 2022;
-Diff2I2P, ICCV 2025). Here :math:`z_t = \\sqrt{\\bar\\alpha_t} z + \\sqrt{1-\\bar\\alpha_t}
+Diff2I2P, ICCV 2025). ``jacobian="full"`` instead back-propagates the same residual through
+the prior and the control image: the exact gradient of the weighted denoising error.
+Here :math:`z_t = \\sqrt{\\bar\\alpha_t} z + \\sqrt{1-\\bar\\alpha_t}
 \\epsilon`, :math:`t` is drawn uniformly per sample and :math:`m` is the valid region.
 
 The prior is any callable ``noise_predictor(noisy_latents, timesteps, control) -> eps_hat``
@@ -49,8 +51,10 @@ DepthToControl = Callable[[torch.Tensor], torch.Tensor]
 
 Weighting = Literal["sds", "uniform", "fantasia3d"]
 ChannelReduction = Literal["sum", "mean"]
+Jacobian = Literal["skip", "full"]
 WEIGHTINGS = get_args(Weighting)
 CHANNEL_REDUCTIONS = get_args(ChannelReduction)
+JACOBIANS = get_args(Jacobian)
 
 # Stable Diffusion's VAE (and its depth ControlNet's conditioning encoder) downsample by 8:
 # the control image of a 64x64 latent is 512x512.
@@ -190,9 +194,11 @@ def _check_options(
     weighting: str,
     channel_reduce: str,
     grad_clip: float | None,
+    jacobian: str = "skip",
 ) -> tuple[float, float]:
     check_choice(weighting, "weighting", Weighting)
     check_choice(channel_reduce, "channel_reduce", ChannelReduction)
+    check_choice(jacobian, "jacobian", Jacobian)
     try:
         lo, hi = (float(v) for v in t_range)
     except (TypeError, ValueError):
@@ -222,16 +228,19 @@ class CSDOutput(NamedTuple):
 
     Attributes:
         loss: :math:`()` scalar surrogate; its backward puts ``grad`` on the depth resized
-            to the latent size (and from there on ``depth``). Its value is
-            ``0.5 * ||grad||²``, for logging only.
+            to the latent size (and from there on ``depth``), or, with
+            ``jacobian="full"``, on ``depth`` itself. Its value is ``0.5 * ||grad||²``, for
+            logging only.
         timesteps: :math:`(B,)` int64 diffusion timesteps drawn.
         weights: :math:`(B,)` the weights :math:`w(t)`.
         residual_norm: :math:`(B,)` the norm of :math:`m \\odot (\\hat\\epsilon - \\epsilon)`
             over channels and pixels (after zeroing non-finite entries).
         grad: :math:`(B, 1, h, w)` the gradient injected at latent size (weighted, masked,
-            clipped, channel-reduced).
-        finite: :math:`(B,)` bool, False where the noise prediction had non-finite entries
-            in the valid region (they contribute zero; the other samples are unaffected).
+            clipped, channel-reduced); with ``jacobian="full"``, :math:`(B, 1, H, W)` the
+            gradient put on ``depth``.
+        finite: :math:`(B,)` bool, False where the noise prediction (or, with
+            ``jacobian="full"``, its back-propagated gradient) had non-finite entries in the
+            valid region (they contribute zero; the other samples are unaffected).
     """
 
     loss: torch.Tensor
@@ -255,6 +264,7 @@ def control_side_score_distillation(
     channel_reduce: str = "sum",
     grad_clip: float | None = None,
     depth_to_control: DepthToControl | None = None,
+    jacobian: str = "skip",
 ) -> CSDOutput:
     """One Control-Side Score Distillation step: a diffusion prior's gradient on depth.
 
@@ -280,6 +290,16 @@ def control_side_score_distillation(
     (reported in ``finite``); ``grad_clip`` clamps each entry to ``[-c, c]`` before the
     channel reduction (``"sum"`` as the paper's release, or ``"mean"``).
 
+    ``jacobian="full"`` keeps the prior's Jacobian: the prediction runs with autograd on
+    ``control = depth_to_control(depth)`` (no parameter gradient is formed), and ``depth``
+    receives :math:`m_{full} \\odot J^\\top (m \\odot g_C)`, ``g_C`` the clipped gradient
+    before the channel reduction and ``J`` the Jacobian of :math:`\\hat\\epsilon` wrt
+    ``depth``: without clipping, the exact gradient of
+    :math:`\\sum_b \\tfrac{w(t_b)}{2} \\| m \\odot (\\hat\\epsilon - \\epsilon) \\|^2`.
+    It costs a backward pass through the prior and keeps its activations; on the learned
+    prior its pose gradient points to the true pose, where the skipped Jacobian's does not
+    (``docs/csd.rst``).
+
     Args:
         latents: :math:`(B, C, h, w)` clean image latents (detached; no gradient flows to
             them).
@@ -296,9 +316,12 @@ def control_side_score_distillation(
         channel_reduce: ``"sum"`` or ``"mean"`` over the latent channels.
         grad_clip: ``None`` or ``c > 0``: clamp the gradient entries to ``[-c, c]``.
         depth_to_control: ``f(depth (B, 1, H, W)) -> control (B, 3, H', W')`` applied to the
-            detached depth. ``None``: :func:`depth_control_image` at ``s`` times the latent
-            size, ``s = noise_predictor.control_scale_factor`` if it has one, else 8
-            (Stable Diffusion).
+            detached depth (differentiable for ``jacobian="full"``). ``None``:
+            :func:`depth_control_image` at ``s`` times the latent size,
+            ``s = noise_predictor.control_scale_factor`` if it has one, else 8 (Stable
+            Diffusion).
+        jacobian: ``"skip"`` (score distillation, the paper's) or ``"full"`` (back-propagate
+            through the prior; ``noise_predictor`` must be differentiable wrt ``control``).
 
     Returns:
         A :class:`CSDOutput` (``loss``, ``timesteps``, ``weights``, ``residual_norm``,
@@ -318,7 +341,7 @@ def control_side_score_distillation(
         >>> depth.grad.shape, out.timesteps.shape, out.grad.shape
         (torch.Size([2, 1, 32, 32]), torch.Size([2]), torch.Size([2, 1, 8, 8]))
     """
-    t_lo, t_hi = _check_options(t_range, weighting, channel_reduce, grad_clip)
+    t_lo, t_hi = _check_options(t_range, weighting, channel_reduce, grad_clip, jacobian)
     dims = check_shape(latents, "latents", ("B", "C", "h", "w"))
     check_shape(depth, "depth", ("B", 1, "H", "W"), dims)
     check_float(latents, "latents")
@@ -353,15 +376,17 @@ def control_side_score_distillation(
     z = latents.detach()
     abv = ab.view(B, 1, 1, 1)
     z_t = abv.sqrt() * z + (1.0 - abv).sqrt() * eps
-    with torch.no_grad():
+    full = jacobian == "full"
+    d_in = depth.detach().requires_grad_(full)
+    with torch.set_grad_enabled(full):
         if depth_to_control is None:
             scale = int(getattr(noise_predictor, "control_scale_factor", _DEFAULT_CONTROL_SCALE))
-            control = depth_control_image(depth.detach(), size=(scale * h, scale * w))
+            control = depth_control_image(d_in, size=(scale * h, scale * w))
         else:
-            control = depth_to_control(depth.detach())
-        eps_hat = noise_predictor(z_t, t, control)
-    check_shape(eps_hat, "noise_predictor output", tuple(latents.shape))
-    eps_hat = eps_hat.detach().to(dtype)
+            control = depth_to_control(d_in)
+        eps_hat_out = noise_predictor(z_t, t, control)
+    check_shape(eps_hat_out, "noise_predictor output", tuple(latents.shape))
+    eps_hat = eps_hat_out.detach().to(dtype)
 
     m_full = mask.detach().to(dtype)
     m = _resize(m_full, (h, w))
@@ -371,10 +396,12 @@ def control_side_score_distillation(
     grad = weights.view(B, 1, 1, 1) * residual
     if grad_clip is not None:
         grad = grad.clamp(-float(grad_clip), float(grad_clip))
-    grad = grad.sum(1, keepdim=True) if channel_reduce == "sum" else grad.mean(1, keepdim=True)
-
-    target = _resize(depth * m_full, (h, w))
-    loss = inject_gradient(target, grad)
+    if full:
+        grad, finite = _full_jacobian(eps_hat_out, d_in, m * grad, m_full, finite)
+        loss = inject_gradient(depth, grad)
+    else:
+        grad = grad.sum(1, keepdim=True) if channel_reduce == "sum" else grad.mean(1, keepdim=True)
+        loss = inject_gradient(_resize(depth * m_full, (h, w)), grad)
     return CSDOutput(
         loss=loss,
         timesteps=t,
@@ -383,6 +410,29 @@ def control_side_score_distillation(
         grad=grad,
         finite=finite,
     )
+
+
+def _full_jacobian(
+    eps_hat: torch.Tensor,
+    depth: torch.Tensor,
+    cotangent: torch.Tensor,
+    m_full: torch.Tensor,
+    finite: torch.Tensor,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """``m_full * J^T cotangent`` (B, 1, H, W), ``J = d eps_hat / d depth``, its non-finite
+    entries zeroed (and reported in ``finite``). Only ``depth`` gets a gradient: the
+    prior's parameters are not among the inputs, so no ``.grad`` is formed for them."""
+    if not eps_hat.requires_grad:
+        raise ValueError(
+            'jacobian="full": the noise prediction does not depend on the control image '
+            "through autograd (is noise_predictor differentiable, outside torch.no_grad?)"
+        )
+    (g,) = torch.autograd.grad(
+        eps_hat, depth, grad_outputs=cotangent.to(eps_hat.dtype), allow_unused=True
+    )
+    g = torch.zeros_like(depth) if g is None else g.to(depth.dtype) * m_full
+    finite = finite & (torch.isfinite(g) | (m_full == 0)).flatten(1).all(dim=1)
+    return torch.nan_to_num(g, nan=0.0, posinf=0.0, neginf=0.0), finite
 
 
 class ControlSideScoreDistillation(torch.nn.Module):
@@ -404,6 +454,8 @@ class ControlSideScoreDistillation(torch.nn.Module):
         grad_clip: ``None`` or ``c > 0`` to clamp gradient entries.
         depth_to_control: ``f(depth (B, 1, H, W)) -> (B, 3, H', W')``; ``None`` for
             :func:`depth_control_image` at the model's resolution.
+        jacobian: ``"skip"`` (score distillation) or ``"full"`` (back-propagate through
+            the prior).
 
     Raises:
         ShapeError: if ``alphas_cumprod`` is not 1-D.
@@ -431,9 +483,10 @@ class ControlSideScoreDistillation(torch.nn.Module):
         channel_reduce: str = "sum",
         grad_clip: float | None = None,
         depth_to_control: DepthToControl | None = None,
+        jacobian: str = "skip",
     ) -> None:
         super().__init__()
-        self.t_range = _check_options(t_range, weighting, channel_reduce, grad_clip)
+        self.t_range = _check_options(t_range, weighting, channel_reduce, grad_clip, jacobian)
         _check_alphas_cumprod(alphas_cumprod)
         if not bool(((alphas_cumprod > 0) & (alphas_cumprod <= 1)).all()):
             raise ValueError("alphas_cumprod: expected values in (0, 1]")
@@ -445,6 +498,7 @@ class ControlSideScoreDistillation(torch.nn.Module):
         self.channel_reduce = channel_reduce
         self.grad_clip = grad_clip
         self.depth_to_control = depth_to_control
+        self.jacobian = jacobian
 
     def forward(
         self,
@@ -466,11 +520,12 @@ class ControlSideScoreDistillation(torch.nn.Module):
             channel_reduce=self.channel_reduce,
             grad_clip=self.grad_clip,
             depth_to_control=self.depth_to_control,
+            jacobian=self.jacobian,
         )
 
     def extra_repr(self) -> str:
         return (
             f"T={self.alphas_cumprod.shape[0]}, t_range={self.t_range}, "
             f"weighting={self.weighting!r}, channel_reduce={self.channel_reduce!r}, "
-            f"grad_clip={self.grad_clip}"
+            f"grad_clip={self.grad_clip}, jacobian={self.jacobian!r}"
         )
