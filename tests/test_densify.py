@@ -530,6 +530,29 @@ def test_batched_equals_per_image() -> None:
         )
 
 
+@pytest.mark.parametrize("preset", ["freereg", "ip_basic", "diff2i2p", "multiscale"])
+def test_band_seams_do_not_change_the_result(monkeypatch, preset: str) -> None:
+    """Bands of 8 rows (many seams, inside and between the maps of a batch) give the
+    value and the gradient of one band per stage."""
+
+    def run() -> tuple[torch.Tensor, torch.Tensor]:
+        x = sparse_maps(2, 90, 70, 0.08, seed=4, dtype=torch.float64) * 4.0
+        x.requires_grad_()
+        if preset == "multiscale":
+            out = dro.densify_depth_multiscale(x, extrapolate=True)
+        else:
+            out = dro.densify_depth(x, preset=preset, extrapolate=True)
+        (g,) = torch.autograd.grad((out * torch.linspace(0, 1, out.numel()).view_as(out)).sum(), x)
+        return out.detach(), g
+
+    monkeypatch.setattr(mo, "BAND_BYTES", 1 << 30)  # one band
+    whole = run()
+    monkeypatch.setattr(mo, "BAND_BYTES", 1)  # the minimum: 8 rows
+    banded = run()
+    torch.testing.assert_close(banded[0], whole[0], atol=0, rtol=0)
+    torch.testing.assert_close(banded[1], whole[1], atol=0, rtol=0)
+
+
 def test_empty_maps_give_empty_maps(dtype: torch.dtype) -> None:
     zeros = torch.zeros(2, 1, 17, 23, dtype=dtype)
     for preset in ("freereg", "ip_basic", "diff2i2p"):

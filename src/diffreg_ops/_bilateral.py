@@ -13,8 +13,10 @@ by the table's interpolation error (:func:`lut_error_bound`). Where OpenCV is bu
 Intel IPP (the pip wheels), ``cv2.bilateralFilter`` runs IPP's filter instead, which is the
 exact Gaussian to a few float32 ulps; the bound covers both.
 
-The backward pass is written out, recomputing the weights instead of saving one tensor
-per tap. With ``c = -1 / (2 sigma_color^2)`` and ``a_p = g_p / sum_q w_pq``::
+The backward pass is written out. It reuses the forward's range weights, one tensor per
+pair of opposite taps (six for ``d = 5``), saved by the differentiable forward, which runs
+on the whole map (the no-gradient forward runs in bands of rows and keeps nothing). With
+``c = -1 / (2 sigma_color^2)`` and ``a_p = g_p / sum_q w_pq``::
 
     dy_p / dx_q = (w_pq + t_pq) / D_p   (through the value and its weight, q != p)
     dy_p / dx_p = (1 - sum_q t_pq) / D_p (the centre, through every weight)
@@ -84,25 +86,33 @@ def _half_taps(radius: int, sigma_space: float) -> tuple[tuple[int, int, float],
 
 
 def _pairs(
-    p: Tensor, radius: int, sigma_color: float, sigma_space: float
-) -> Iterator[tuple[tuple[Tensor, Tensor, Tensor, Tensor], tuple[slice, slice]]]:
-    """For each pair of taps ``(+o, -o)`` of the padded maps ``p`` (pad ``radius``):
-    ``(w+, v+, w-, v-)`` (each interior pixel's weight and neighbour value for the two
-    taps) and the neighbour ``+o``'s slice of ``p``. The weight of the pair ``(q, q + o)``
-    serves both pixels, ``q``'s tap ``+o`` and ``(q + o)``'s tap ``-o``, so a pair costs one
-    ``exp``, computed over the box of the ``q`` that either needs (reflected pixels
-    included)."""
+    p: Tensor,
+    radius: int,
+    sigma_color: float,
+    sigma_space: float,
+    saved: tuple[Tensor, ...] | None = None,
+) -> Iterator[tuple[Tensor, tuple[Tensor, Tensor, Tensor, Tensor], tuple[slice, slice]]]:
+    """For each pair of taps ``(+o, -o)`` of the padded maps ``p`` (pad ``radius``): the
+    pair's weights over its box, ``(w+, v+, w-, v-)`` (each interior pixel's weight and
+    neighbour value for the two taps) and the neighbour ``+o``'s slice of ``p``. The weight
+    of the pair ``(q, q + o)`` serves both pixels, ``q``'s tap ``+o`` and ``(q + o)``'s tap
+    ``-o``, so a pair costs one ``exp``, computed over the box of the ``q`` that either
+    needs (reflected pixels included), or taken from ``saved`` (the boxes of an earlier
+    call on the same ``p``)."""
     r = radius
     H, W = p.shape[-2] - 2 * r, p.shape[-1] - 2 * r
     c = -0.5 / sigma_color**2
     lo = _floor(p.dtype)
-    for i, j, s in _half_taps(r, sigma_space):
+    for n, (i, j, s) in enumerate(_half_taps(r, sigma_space)):
         # q spans rows [r - i, r + H) (i >= 0) and columns [r - max(j, 0), r + W - min(j, 0))
         r0, c0 = r - i, r - max(j, 0)
         h, w_ = H + i, W + abs(j)
         a = p[:, r0 : r0 + h, c0 : c0 + w_]
         b = p[:, r0 + i : r0 + i + h, c0 + j : c0 + j + w_]
-        wq = torch.sub(b, a).square_().mul_(c).add_(math.log(s)).clamp_(min=lo).exp_()
+        if saved is None:
+            wq = torch.sub(b, a).square_().mul_(c).add_(math.log(s)).clamp_(min=lo).exp_()
+        else:
+            wq = saved[n]
         at_p = (slice(i, i + H), slice(r - c0, r - c0 + W))  # q = p: p's tap +o
         at_back = (slice(0, H), slice(r - c0 - j, r - c0 - j + W))  # q = p - o: tap -o
         taps = (
@@ -111,7 +121,7 @@ def _pairs(
             wq[:, at_back[0], at_back[1]],
             a[:, at_back[0], at_back[1]],
         )
-        yield taps, (slice(r + i, r + i + H), slice(r + j, r + j + W))
+        yield wq, taps, (slice(r + i, r + i + H), slice(r + j, r + j + W))
 
 
 # rows per band on the CPU: a band's maps stay in the L2 cache (as in _morphology)
@@ -129,30 +139,43 @@ def _forward(
     for r0 in range(0, H, rows):
         r1 = min(r0 + rows, H)
         num, d = x[:, r0:r1].clone(), den[:, r0:r1]
-        for (wf, vf, wb, vb), _ in _pairs(p[:, r0 : r1 + 2 * r], r, sigma_color, sigma_space):
+        for _, (wf, vf, wb, vb), _ in _pairs(p[:, r0 : r1 + 2 * r], r, sigma_color, sigma_space):
             num.addcmul_(wf, vf).addcmul_(wb, vb)
             d.add_(wf).add_(wb)
         torch.div(num, d, out=y[:, r0:r1])
     return y, den
 
 
+def _forward_keeping_weights(
+    x: Tensor, radius: int, sigma_color: float, sigma_space: float
+) -> tuple[Tensor, ...]:
+    """``(y, sum_q w_pq, *pair weights)`` on the whole map."""
+    num, den = x.clone(), torch.ones_like(x)
+    weights = []
+    for wq, (wf, vf, wb, vb), _ in _pairs(_padded(x, radius), radius, sigma_color, sigma_space):
+        num.addcmul_(wf, vf).addcmul_(wb, vb)
+        den.add_(wf).add_(wb)
+        weights.append(wq)
+    return (num.div_(den), den, *weights)
+
+
 class _Bilateral(torch.autograd.Function):
     @staticmethod
     def forward(
         x: Tensor, radius: int, sigma_color: float, sigma_space: float
-    ) -> tuple[Tensor, Tensor]:
-        return _forward(x, radius, sigma_color, sigma_space)
+    ) -> tuple[Tensor, ...]:
+        return _forward_keeping_weights(x, radius, sigma_color, sigma_space)
 
     @staticmethod
     def setup_context(ctx: Any, inputs: tuple[Any, ...], output: Any) -> None:
         x, radius, sigma_color, sigma_space = inputs
-        ctx.mark_non_differentiable(output[1])
+        ctx.mark_non_differentiable(*output[1:])
         ctx.save_for_backward(x, *output)
         ctx.options = (radius, sigma_color, sigma_space)
 
     @staticmethod
-    def backward(ctx: Any, g: Tensor, _: Tensor) -> tuple[Tensor | None, None, None, None]:
-        x, y, den = ctx.saved_tensors
+    def backward(ctx: Any, g: Tensor, *_: Tensor) -> tuple[Tensor | None, None, None, None]:
+        x, y, den, *weights = ctx.saved_tensors
         radius, sigma_color, sigma_space = ctx.options
         r, (H, W) = radius, x.shape[-2:]
         k = -1.0 / sigma_color**2  # 2 c
@@ -160,7 +183,8 @@ class _Bilateral(torch.autograd.Function):
         centre = a.clone()
         p = _padded(x, r)
         gp = torch.zeros_like(p)
-        for (wf, vf, wb, vb), (rows, cols) in _pairs(p, r, sigma_color, sigma_space):
+        pairs = _pairs(p, r, sigma_color, sigma_space, tuple(weights))
+        for _wq, (wf, vf, wb, vb), (rows, cols) in pairs:
             # tap +o: the neighbour is the padded cell p + o; tap -o: the cell p - o
             for w, v, (rr, cc) in (
                 (wf, vf, (rows, cols)),
@@ -190,7 +214,7 @@ def stage_bilateral(
         r = radius
         num = x[r:-r, r:-r].clone()
         den = torch.ones_like(num)
-        for (wf, vf, wb, vb), _ in _pairs(x[None], r, sigma_color, sigma_space):
+        for _, (wf, vf, wb, vb), _ in _pairs(x[None], r, sigma_color, sigma_space):
             num.addcmul_(wf[0], vf[0]).addcmul_(wb[0], vb[0])
             den.add_(wf[0]).add_(wb[0])
         mo.invert(num.div_(den), max_depth, domain, ws, out)

@@ -45,9 +45,11 @@ Tensor = torch.Tensor
 # dilation) reads 5 pixels around each output, and the median needs one spare row. A Frame
 # for a wider structuring element pads by its radius.
 PAD = 5
-# Bytes per band tensor on CPU (measured best on a 2 MiB-L2 core: larger bands spill the
-# median's two dozen live temporaries out of L2, smaller ones pay per-op overhead).
-BAND_BYTES = 256 * 1024
+# Bytes per band tensor on CPU. Smaller bands keep the median's two dozen live temporaries
+# in L2, larger ones pay less per-op overhead (a few microseconds of Python per op). On the
+# 1 MiB-L2 EPYC VM of benchmarks/RESULTS.md, 768 KiB ran fill_in_fast 25-35 % faster than
+# 256 KiB (which had been best on a 2 MiB-L2 core) and within noise of 1 MiB.
+BAND_BYTES = 768 * 1024
 
 _I64_MIN = -(2**63)
 _I64_MAX = 2**63 - 1
