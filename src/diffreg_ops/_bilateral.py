@@ -183,6 +183,8 @@ class _Bilateral(torch.autograd.Function):
         centre = a.clone()
         p = _padded(x, r)
         gp = torch.zeros_like(p)
+        # three buffers for every tap: a fresh map-sized tensor per op costs its page faults
+        u, d, e = (torch.empty_like(x) for _ in range(3))
         pairs = _pairs(p, r, sigma_color, sigma_space, tuple(weights))
         for _wq, (wf, vf, wb, vb), (rows, cols) in pairs:
             # tap +o: the neighbour is the padded cell p + o; tap -o: the cell p - o
@@ -190,8 +192,8 @@ class _Bilateral(torch.autograd.Function):
                 (wf, vf, (rows, cols)),
                 (wb, vb, (_mirror(rows, r, H), _mirror(cols, r, W))),
             ):
-                u = w * a
-                d = (v - x).mul_(v - y)  # a t_pq = k u d
+                torch.mul(w, a, out=u)
+                torch.sub(v, x, out=d).mul_(torch.sub(v, y, out=e))  # a t_pq = k u d
                 centre.addcmul_(d, u, value=-k)
                 gp[:, rr, cc].addcmul_(d, u, value=k).add_(u)
         return centre + _fold(gp, x, r), None, None, None
