@@ -136,6 +136,7 @@ def descent(
     optimizer: str = "ngd",
     eta: float = 0.4,
     decay: float = 0.9,
+    rot_weight: float = 1.0,
     lr_rot: float = 2e-3,
     lr_t: float = 5e-3,
     draws: int = 1,
@@ -145,7 +146,8 @@ def descent(
     the first descent direction and the direction to the truth: five (B,) tensors.
 
     ``ngd``: ``x <- x + eta decay^k d / |d|`` in pose-error units (w in degrees, dt in
-    units of 4 cm), ``d`` the step direction; ``adam``: Adam on ``(w, dt)`` with the
+    units of 4 cm), ``d`` the step direction with its rotation part scaled by
+    ``rot_weight`` (a diagonal preconditioner); ``adam``: Adam on ``(w, dt)`` with the
     learning rates ``lr_rot`` (radians) and ``lr_t`` (metres). ``fixed`` reuses the same
     ``draws`` draws of ``(t, eps)`` at every step, so that the descent minimises one fixed
     sample of the residual (the one the ranking compares)."""
@@ -177,6 +179,7 @@ def descent(
             gen=gen,
             size=size,
         )
+        d[:, :3] *= rot_weight
         if k == 0:
             cosine = torch.nn.functional.cosine_similarity(d, to_truth, dim=1)
         if optimizer == "adam":
@@ -248,6 +251,9 @@ def main() -> None:
     ap.add_argument("--optimizer", choices=("ngd", "adam"), default="ngd")
     ap.add_argument("--eta", type=float, default=0.4, help="ngd first step, pose-error units")
     ap.add_argument("--decay", type=float, default=0.9, help="ngd step decay per step")
+    ap.add_argument(
+        "--rot-weight", type=float, default=1.0, help="scale of the step's rotation part"
+    )
     ap.add_argument("--lr-rot", type=float, default=2e-3, help="Adam lr, radians")
     ap.add_argument("--lr-t", type=float, default=5e-3, help="Adam lr, metres")
     ap.add_argument(
@@ -321,6 +327,7 @@ def main() -> None:
                 optimizer=args.optimizer,
                 eta=args.eta,
                 decay=args.decay,
+                rot_weight=args.rot_weight,
                 lr_rot=args.lr_rot,
                 lr_t=args.lr_t,
                 draws=args.step_draws,
@@ -343,6 +350,7 @@ def main() -> None:
         report[f"descent_{mode}"] = {
             "steps": args.steps,
             "optimizer": args.optimizer,
+            "rot_weight": args.rot_weight,
             "step_draws": args.step_draws,
             "fixed_draws": args.fixed_draws,
             "lowered": better,
