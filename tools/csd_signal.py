@@ -134,7 +134,7 @@ def descent(
     seed: int,
     size: tuple[int, int],
     optimizer: str = "ngd",
-    eta: float = 0.4,
+    eta: float = 0.2,
     decay: float = 0.9,
     rot_weight: float = 1.0,
     lr_rot: float = 2e-3,
@@ -249,7 +249,7 @@ def main() -> None:
     ap.add_argument("--start-deg", type=float, default=3.0)
     ap.add_argument("--start-cm", type=float, default=10.0)
     ap.add_argument("--optimizer", choices=("ngd", "adam"), default="ngd")
-    ap.add_argument("--eta", type=float, default=0.4, help="ngd first step, pose-error units")
+    ap.add_argument("--eta", type=float, default=0.2, help="ngd first step, pose-error units")
     ap.add_argument("--decay", type=float, default=0.9, help="ngd step decay per step")
     ap.add_argument(
         "--rot-weight", type=float, default=1.0, help="scale of the step's rotation part"
