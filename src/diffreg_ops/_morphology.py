@@ -181,10 +181,9 @@ class Scratch:
     Allocating and freeing a hundred band-sized (768 KiB) tensors per band makes glibc's
     malloc map and trim pages over and over (the page faults cost as much as the arithmetic);
     slots of a per-thread arena avoid that and keep recently freed (cache-hot) memory in use.
-    Creating
-    a tensor view costs more than a min/max on a band in Python, so the views of each slot
-    are kept too. Off the CPU, or when the arena is exhausted, ``get`` falls back to
-    ``torch.empty``.
+    Creating a tensor view costs more than a min/max on a band in Python, so the views of
+    each slot are kept too. Off the CPU, or when the arena is exhausted, ``get`` falls back
+    to ``torch.empty``.
     """
 
     def __init__(
