@@ -13,6 +13,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import diffreg_ops as dro
+from diffreg_ops import _bilateral as bl
 from diffreg_ops import _morphology as mo
 from diffreg_ops._bilateral import bilateral, lut_error_bound
 
@@ -533,24 +534,28 @@ def test_batched_equals_per_image() -> None:
 @pytest.mark.parametrize("preset", ["freereg", "ip_basic", "diff2i2p", "multiscale"])
 def test_band_seams_do_not_change_the_result(monkeypatch, preset: str) -> None:
     """Bands of 8 rows (many seams, inside and between the maps of a batch) give the
-    value and the gradient of one band per stage."""
+    value (with and without a gradient) and the gradient of one band per stage."""
 
-    def run() -> tuple[torch.Tensor, torch.Tensor]:
-        x = sparse_maps(2, 90, 70, 0.08, seed=4, dtype=torch.float64) * 4.0
-        x.requires_grad_()
+    def densify(x: torch.Tensor) -> torch.Tensor:
         if preset == "multiscale":
-            out = dro.densify_depth_multiscale(x, extrapolate=True)
-        else:
-            out = dro.densify_depth(x, preset=preset, extrapolate=True)
-        (g,) = torch.autograd.grad((out * torch.linspace(0, 1, out.numel()).view_as(out)).sum(), x)
-        return out.detach(), g
+            return dro.densify_depth_multiscale(x, extrapolate=True)
+        return dro.densify_depth(x, preset=preset, extrapolate=True)
 
-    monkeypatch.setattr(mo, "BAND_BYTES", 1 << 30)  # one band
+    def run() -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        x = sparse_maps(2, 90, 70, 0.08, seed=4, dtype=torch.float64) * 4.0
+        plain = densify(x)
+        out = densify(x.requires_grad_())
+        (g,) = torch.autograd.grad((out * torch.linspace(0, 1, out.numel()).view_as(out)).sum(), x)
+        return plain, out.detach(), g
+
+    for module, name in ((mo, "BAND_BYTES"), (bl, "_BAND_BYTES")):
+        monkeypatch.setattr(module, name, 1 << 30)  # one band
     whole = run()
-    monkeypatch.setattr(mo, "BAND_BYTES", 1)  # the minimum: 8 rows
+    for module, name in ((mo, "BAND_BYTES"), (bl, "_BAND_BYTES")):
+        monkeypatch.setattr(module, name, 1)  # the minimum: 8 rows
     banded = run()
-    torch.testing.assert_close(banded[0], whole[0], atol=0, rtol=0)
-    torch.testing.assert_close(banded[1], whole[1], atol=0, rtol=0)
+    for b, w in zip(banded, whole, strict=True):
+        torch.testing.assert_close(b, w, atol=0, rtol=0)
 
 
 def test_empty_maps_give_empty_maps(dtype: torch.dtype) -> None:

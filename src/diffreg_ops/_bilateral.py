@@ -31,10 +31,8 @@ from functools import cache
 from typing import Any
 
 import torch
-import torch.nn.functional as F
 
 from . import _morphology as mo
-from ._morphology import reflect101
 
 __all__: list[str] = []
 
@@ -50,27 +48,6 @@ def disc_taps(radius: int, sigma_space: float) -> tuple[tuple[int, int, float], 
             if (i, j) != (0, 0) and i * i + j * j <= radius * radius:
                 taps.append((i, j, math.exp(-(i * i + j * j) / (2.0 * sigma_space**2))))
     return tuple(taps)
-
-
-def _padded(x: Tensor, r: int) -> Tensor:
-    """``(B, H, W) -> (B, H + 2r, W + 2r)`` with the border reflected (reflect-101)."""
-    H, W = x.shape[-2:]
-    if r < H and r < W:  # torch's "reflect" is reflect-101, and much faster than gathers
-        return F.pad(x[:, None], (r, r, r, r), mode="reflect")[:, 0]
-    rows = torch.tensor([reflect101(i, H) for i in range(-r, H + r)], device=x.device)
-    cols = torch.tensor([reflect101(i, W) for i in range(-r, W + r)], device=x.device)
-    return x.index_select(-2, rows).index_select(-1, cols)
-
-
-def _fold(gp: Tensor, x: Tensor, r: int) -> Tensor:
-    """Adjoint of :func:`_padded`: add each padded cell's gradient to its source pixel."""
-    H, W = x.shape[-2:]
-    if r < H and r < W:
-        return torch.ops.aten.reflection_pad2d_backward(gp[:, None], x[:, None], [r] * 4)[:, 0]
-    rows = torch.tensor([reflect101(i, H) for i in range(-r, H + r)], device=gp.device)
-    cols = torch.tensor([reflect101(i, W) for i in range(-r, W + r)], device=gp.device)
-    g = gp.new_zeros(gp.shape[0], H, W + 2 * r).index_add_(1, rows, gp)
-    return gp.new_zeros(gp.shape[0], H, W).index_add_(2, cols, g)
 
 
 def _floor(dtype: torch.dtype) -> float:
@@ -124,6 +101,27 @@ def _pairs(
         yield wq, taps, (slice(r + i, r + i + H), slice(r + j, r + j + W))
 
 
+def _sums(
+    p: Tensor,
+    radius: int,
+    sigma_color: float,
+    sigma_space: float,
+    den: Tensor,
+    keep: list[Tensor] | None = None,
+) -> Tensor:
+    """``sum_q w_pq x_q`` over the interior of the padded maps ``p``; ``sum_q w_pq`` is
+    added to ``den`` (which holds the centre's weight, 1), and each pair's weights are
+    appended to ``keep`` when given."""
+    r = radius
+    num = p[:, r:-r, r:-r].clone()
+    for wq, (wf, vf, wb, vb), _ in _pairs(p, r, sigma_color, sigma_space):
+        num.addcmul_(wf, vf).addcmul_(wb, vb)
+        den.add_(wf).add_(wb)
+        if keep is not None:
+            keep.append(wq)
+    return num
+
+
 # rows per band on the CPU: a band's maps stay in the L2 cache (as in _morphology)
 _BAND_BYTES = 256 * 1024
 
@@ -133,15 +131,13 @@ def _forward(
 ) -> tuple[Tensor, Tensor]:
     """``(y, sum_q w_pq)``, in bands of rows on the CPU."""
     r, (H, W) = radius, x.shape[-2:]
-    p = _padded(x, r)
+    p = mo.pad_reflect101(x, r)
     y, den = torch.empty_like(x), torch.ones_like(x)
     rows = max(8, _BAND_BYTES // (W * x.element_size())) if x.device.type == "cpu" else H
     for r0 in range(0, H, rows):
         r1 = min(r0 + rows, H)
-        num, d = x[:, r0:r1].clone(), den[:, r0:r1]
-        for _, (wf, vf, wb, vb), _ in _pairs(p[:, r0 : r1 + 2 * r], r, sigma_color, sigma_space):
-            num.addcmul_(wf, vf).addcmul_(wb, vb)
-            d.add_(wf).add_(wb)
+        d = den[:, r0:r1]
+        num = _sums(p[:, r0 : r1 + 2 * r], r, sigma_color, sigma_space, d)
         torch.div(num, d, out=y[:, r0:r1])
     return y, den
 
@@ -150,12 +146,10 @@ def _forward_keeping_weights(
     x: Tensor, radius: int, sigma_color: float, sigma_space: float
 ) -> tuple[Tensor, ...]:
     """``(y, sum_q w_pq, *pair weights)`` on the whole map."""
-    num, den = x.clone(), torch.ones_like(x)
-    weights = []
-    for wq, (wf, vf, wb, vb), _ in _pairs(_padded(x, radius), radius, sigma_color, sigma_space):
-        num.addcmul_(wf, vf).addcmul_(wb, vb)
-        den.add_(wf).add_(wb)
-        weights.append(wq)
+    den = torch.ones_like(x)
+    weights: list[Tensor] = []
+    p = mo.pad_reflect101(x, radius)
+    num = _sums(p, radius, sigma_color, sigma_space, den, weights)
     return (num.div_(den), den, *weights)
 
 
@@ -181,7 +175,7 @@ class _Bilateral(torch.autograd.Function):
         k = -1.0 / sigma_color**2  # 2 c
         a = g / den
         centre = a.clone()
-        p = _padded(x, r)
+        p = mo.pad_reflect101(x, r)
         gp = torch.zeros_like(p)
         # three buffers for every tap: a fresh map-sized tensor per op costs its page faults
         u, d, e = (torch.empty_like(x) for _ in range(3))
@@ -196,7 +190,7 @@ class _Bilateral(torch.autograd.Function):
                 torch.sub(v, x, out=d).mul_(torch.sub(v, y, out=e))  # a t_pq = k u d
                 centre.addcmul_(d, u, value=-k)
                 gp[:, rr, cc].addcmul_(d, u, value=k).add_(u)
-        return centre + _fold(gp, x, r), None, None, None
+        return centre + mo.fold_reflect101(gp, x, r), None, None, None
 
 
 def _mirror(s: slice, r: int, n: int) -> slice:
@@ -214,12 +208,9 @@ def stage_bilateral(
 
     def fn(x: Tensor, out: Tensor, domain: mo.Domain, ws: mo.Scratch | mo.NoScratch) -> None:
         r = radius
-        num = x[r:-r, r:-r].clone()
-        den = torch.ones_like(num)
-        for _, (wf, vf, wb, vb), _ in _pairs(x[None], r, sigma_color, sigma_space):
-            num.addcmul_(wf[0], vf[0]).addcmul_(wb[0], vb[0])
-            den.add_(wf[0]).add_(wb[0])
-        mo.invert(num.div_(den), max_depth, domain, ws, out)
+        den = torch.ones_like(x[None, r:-r, r:-r])
+        num = _sums(x[None], r, sigma_color, sigma_space, den)
+        mo.invert(num.div_(den)[0], max_depth, domain, ws, out)
 
     return fn
 
@@ -250,7 +241,7 @@ def lut_error_bound(
     h = (hi - lo) / bins
     s2 = sigma_color**2
     y, den = _forward(xd, radius, sigma_color, sigma_space)
-    p = _padded(xd, radius)
+    p = mo.pad_reflect101(xd, radius)
     spread = torch.zeros_like(xd)
     esum = torch.zeros_like(xd)
     for i, j, s in disc_taps(radius, sigma_space):

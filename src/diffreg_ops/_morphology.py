@@ -36,6 +36,7 @@ from dataclasses import dataclass
 from functools import cache
 
 import torch
+import torch.nn.functional as F
 
 __all__: list[str] = []
 
@@ -344,6 +345,27 @@ def reflect101(i: int, n: int) -> int:
     while i < 0 or i >= n:
         i = -i if i < 0 else 2 * (n - 1) - i
     return i
+
+
+def pad_reflect101(x: Tensor, r: int) -> Tensor:
+    """``(B, H, W) -> (B, H + 2r, W + 2r)`` with the border reflected (reflect-101)."""
+    H, W = x.shape[-2:]
+    if r < H and r < W:  # torch's "reflect" is reflect-101, and much faster than gathers
+        return F.pad(x[:, None], (r, r, r, r), mode="reflect")[:, 0]
+    rows = torch.tensor([reflect101(i, H) for i in range(-r, H + r)], device=x.device)
+    cols = torch.tensor([reflect101(i, W) for i in range(-r, W + r)], device=x.device)
+    return x.index_select(-2, rows).index_select(-1, cols)
+
+
+def fold_reflect101(gp: Tensor, x: Tensor, r: int) -> Tensor:
+    """Adjoint of :func:`pad_reflect101`: add each padded cell's gradient to its source."""
+    H, W = x.shape[-2:]
+    if r < H and r < W:
+        return torch.ops.aten.reflection_pad2d_backward(gp[:, None], x[:, None], [r] * 4)[:, 0]
+    rows = torch.tensor([reflect101(i, H) for i in range(-r, H + r)], device=gp.device)
+    cols = torch.tensor([reflect101(i, W) for i in range(-r, W + r)], device=gp.device)
+    g = gp.new_zeros(gp.shape[0], H, W + 2 * r).index_add_(1, rows, gp)
+    return gp.new_zeros(gp.shape[0], H, W).index_add_(2, cols, g)
 
 
 class Frame:
@@ -812,12 +834,7 @@ def blur_adjoint(g: Tensor, taps: tuple[float, float, float]) -> Tensor:
         rows[:, :, a : a + W].add_(g, alpha=k)
     for a, k in ((0, k0), (1, k1), (2, k2), (3, k1), (4, k0)):
         full[:, a : a + H, :].add_(rows, alpha=k)
-    if H > 2 and W > 2:  # torch's reflection pad is reflect-101
-        return torch.ops.aten.reflection_pad2d_backward(full[:, None], g[:, None], [2] * 4)[:, 0]
-    ri = torch.tensor([reflect101(i, H) for i in range(-2, H + 2)], device=g.device)
-    ci = torch.tensor([reflect101(i, W) for i in range(-2, W + 2)], device=g.device)
-    folded = g.new_zeros(g.shape[0], H, W + 4).index_add_(1, ri, full)
-    return g.new_zeros(g.shape).index_add_(2, ci, folded)
+    return fold_reflect101(full, g, 2)
 
 
 # ------------------------------------------------------------------ extrapolation

@@ -13,7 +13,6 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import torch
-import torch.nn.functional as F
 
 from . import _morphology as mo
 
@@ -131,13 +130,7 @@ class _Blur5(torch.autograd.Function):
 
     @staticmethod
     def forward(x: Tensor, taps: tuple[float, float, float]) -> Tensor:
-        H, W = x.shape[-2:]
-        if H > 2 and W > 2:  # torch's "reflect" is reflect-101
-            p = F.pad(x[:, None], (2, 2, 2, 2), mode="reflect")[:, 0]
-        else:
-            rows = torch.tensor([mo.reflect101(i, H) for i in range(-2, H + 2)], device=x.device)
-            cols = torch.tensor([mo.reflect101(i, W) for i in range(-2, W + 2)], device=x.device)
-            p = x.index_select(-2, rows).index_select(-1, cols)
+        p = mo.pad_reflect101(x, 2)
         ws = mo.NoScratch(x)
         out = torch.stack([mo.blur_line(mo.blur_line(m, taps, 1, ws), taps, 0, ws) for m in p])
         return out
