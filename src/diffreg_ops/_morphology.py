@@ -1,7 +1,7 @@
 """Private building blocks of :mod:`diffreg_ops.densify`: banded morphology, a 5x5 median
 built from merge networks, a separable 5-tap blur and its adjoint.
 
-One piece (~770 lines): every filter runs on the same bands, buffers and value domains.
+One piece (~860 lines): every filter runs on the same bands, buffers and value domains.
 
 Why it is written this way
 --------------------------
