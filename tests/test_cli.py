@@ -40,6 +40,16 @@ def test_demo_returns_the_metrics_it_printed(capsys: pytest.CaptureFixture[str])
     assert f"RTE (registered pairs):          {100 * res['rte_m']:.1f} cm" in out
 
 
+def test_the_shipped_demo_registers_both_pairs_with_mostly_correct_inliers(
+    tmp_path: Path,
+) -> None:
+    from diffreg_ops.demo import run_demo
+
+    res = run_demo(out=tmp_path / "demo.png")  # the defaults: what `diffreg-ops demo` runs
+    assert res["rr"] == 1.0 and res["converged"] == 1.0
+    assert res["inliers_correct"] > 0.5  # the figure's correspondences: mostly green
+
+
 def test_bench_without_benchmarks_folder_fails_clearly(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:

@@ -2,16 +2,24 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import pytest
 import torch
 from hypothesis import given
 from hypothesis import strategies as st
 
-from diffreg_ops import ShapeError, axis_angle_to_matrix, rotation_angle_between
+from diffreg_ops import (
+    ShapeError,
+    axis_angle_to_matrix,
+    backproject_pixels,
+    rotation_angle_between,
+)
 from diffreg_ops.models import (
     ModelConfig,
     ReferenceModel,
     kabsch,
+    refit_rigid,
     rigid_ransac,
     verify_patch_pairs,
 )
@@ -143,3 +151,108 @@ def test_model_verification_refines_from_the_verified_motion() -> None:
         ModelConfig(coarse_verify=0.3)  # needs the depth: image_input = "rgbd"
     with pytest.raises(ValueError, match="coarse_verify"):
         ModelConfig(image_input="rgbd", coarse_verify=-1.0)
+
+
+def test_refit_rigid_tightens_onto_the_pairs_that_agree(device: torch.device) -> None:
+    R, t = _motion(8, batch=2)
+    g = torch.Generator().manual_seed(9)
+    src = torch.randn(2, 200, 3, generator=g, dtype=F64)
+    dst = (
+        src @ R.transpose(1, 2)
+        + t[:, None]
+        + 0.003 * torch.randn(2, 200, 3, generator=g, dtype=F64)
+    )
+    near = torch.zeros(2, 200, dtype=torch.bool)
+    near[:, :60] = True  # 30 % of the pairs 6-10 cm off the surface: wrong, but close
+    push = torch.randn(2, 200, 3, generator=g, dtype=F64)
+    push = (
+        push
+        / push.norm(dim=-1, keepdim=True)
+        * (0.06 + 0.04 * torch.rand(2, 200, 1, generator=g, dtype=F64))
+    )
+    dst = torch.where(near[..., None], dst + push, dst)
+    valid = torch.ones(2, 200, dtype=torch.bool)
+    valid[1, 150:] = False  # e.g. pixels without depth: never used
+    dR = axis_angle_to_matrix(torch.tensor([[0.0, 0.03, 0.0]], dtype=F64))  # 1.7 deg off
+    R0, t0 = dR @ R, t + torch.tensor([0.04, 0.0, 0.0], dtype=F64)  # and 4 cm
+    dev = lambda *xs: [x.to(device) for x in xs]
+    R_fit, t_fit, inl = refit_rigid(
+        *dev(src, dst, R0, t0), (0.2, 0.1, 0.05), valid=valid.to(device)
+    )
+    R_fit, t_fit, inl = R_fit.cpu(), t_fit.cpu(), inl.cpu()
+    assert float(rotation_angle_between(R_fit, R).max()) < 0.1
+    assert float((t_fit - t).norm(dim=-1).max()) < 0.003
+    assert not bool((inl & near).any()) and not bool((inl & ~valid).any())
+    assert inl.sum(-1).tolist() == [140, 90]  # every right pair that may be used
+    # one radius is one Kabsch fit on the pairs within it
+    R1, t1, _ = refit_rigid(src, dst, R0, t0, (0.1,))
+    within = (src @ R0.transpose(1, 2) + t0[:, None] - dst).norm(dim=-1) < 0.1
+    R_k, t_k = kabsch(src, dst, within.to(F64))
+    assert torch.equal(R1, R_k) and torch.equal(t1, t_k)
+    # fewer than 3 pairs within the radius: the motion is kept
+    far = (R0, t0 + 10.0)
+    R2, t2, none = refit_rigid(src, dst, *far, (0.1,))
+    assert torch.equal(R2, far[0]) and torch.equal(t2, far[1]) and not bool(none.any())
+    with pytest.raises(ValueError, match="radii"):
+        refit_rigid(src, dst, R0, t0, ())
+    with pytest.raises(ValueError, match="radii"):
+        refit_rigid(src, dst, R0, t0, (0.1, 0.0))
+    with pytest.raises(ShapeError, match="valid"):
+        refit_rigid(src, dst, R0, t0, (0.1,), valid=valid[:, :5])
+    with pytest.raises(ShapeError, match="R"):
+        refit_rigid(src, dst, R0[:1], t0, (0.1,))
+
+
+def test_model_fine_verification_keeps_the_matches_that_agree_in_3d(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    import diffreg_ops.models.model as model_module
+
+    torch.manual_seed(0)
+    cfg = {**TINY, "verify_candidates": 32, "verify_hypotheses": 64}
+    radii = (0.3, 0.1)
+    model = ReferenceModel(
+        ModelConfig(image_input="rgbd", coarse_verify=0.3, fine_verify=radii, **cfg)
+    ).eval()
+    b = _batch()
+    calls = []
+
+    def spy(*args, **kwargs):
+        calls.append((args, kwargs, refit_rigid(*args, **kwargs)))
+        return calls[-1][2]
+
+    verified = []
+    monkeypatch.setattr(model_module, "refit_rigid", spy)
+    monkeypatch.setattr(
+        model_module,
+        "verify_patch_pairs",
+        lambda *a, **k: verified.append(verify_patch_pairs(*a, **k)) or verified[-1],
+    )
+    reg = model.register(
+        b.image, b.points, b.K, b.depth, generator=torch.Generator().manual_seed(0)
+    )
+    (src, dst, R0, t0, got_radii), kwargs, (_, _, kept) = calls[0]
+    # it refits on the matched points and their pixels lifted with the image's depth
+    assert torch.equal(src, reg.points_3d) and got_radii == radii
+    assert R0 is verified[0].R and t0 is verified[0].t  # from the coarse verified motion
+    z = dst[..., 2]
+    torch.testing.assert_close(dst, backproject_pixels(reg.pixels, z, b.K))
+    assert torch.equal(kwargs["valid"], z > 0)
+    # and PnP refines only on the matches the refit motion keeps
+    assert not bool((reg.inliers & ~kept).any())
+    plain = ReferenceModel(dataclasses.replace(model.config, fine_verify=())).eval()
+    plain.load_state_dict(model.state_dict())
+    ver = plain.register(
+        b.image, b.points, b.K, b.depth, generator=torch.Generator().manual_seed(0)
+    )
+    assert torch.equal(ver.patch_idx, reg.patch_idx)  # the coarse level is unchanged
+    assert len(calls) == 1 and len(verified) == 2  # (the plain model verifies, never refits)
+    with pytest.raises(ValueError, match="fine_verify"):
+        ModelConfig(image_input="rgbd", fine_verify=(0.1,))  # needs coarse_verify
+    with pytest.raises(ValueError, match="fine_verify"):
+        ModelConfig(image_input="rgbd", coarse_verify=0.3, fine_verify=(0.1, -0.1))
+    # TOML arrays become tuples, and to_dict gives plain lists back
+    c = ModelConfig.from_dict(
+        {"image_input": "rgbd", "coarse_verify": 0.3, "fine_verify": [0.1, 0.05]}
+    )
+    assert c.fine_verify == (0.1, 0.05) and c.to_dict()["fine_verify"] == [0.1, 0.05]

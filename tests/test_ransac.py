@@ -137,3 +137,29 @@ def test_pose_init_skips_the_hypotheses_and_refines_from_that_pose() -> None:
         dro.pnp_ransac(x, uv, K, pose_init=(R[:1], t[:1]))
     with pytest.raises(ValueError, match="pose_init"):
         dro.pnp_ransac(x, uv, K, pose_init=(R.float(), t.float()))
+
+
+def test_mask_excludes_correspondences_like_dropping_them() -> None:
+    x, uv, K, R, t, _ = with_outliers(0.3, B=2, N=80, seed=7)
+    keep = torch.ones(2, 80, dtype=torch.bool)
+    keep[:, ::3] = False  # a third masked away, outliers and inliers alike
+    rough = (R, t + torch.tensor([0.005, 0.0, 0.0], dtype=F64))
+    sol = dro.pnp_ransac(x, uv, K, pose_init=rough, mask=keep)
+    assert not bool((sol.inliers & ~keep).any())  # never an inlier
+    assert int(sol.num_inliers.min()) > 30 and bool(sol.converged.all())
+    # the same refinement as on the kept correspondences alone
+    for b in range(2):
+        sub = dro.pnp_ransac(
+            x[b : b + 1, keep[b]], uv[b : b + 1, keep[b]], K,
+            pose_init=(rough[0][b : b + 1], rough[1][b : b + 1]),
+        )  # fmt: skip
+        assert torch.equal(sub.inliers[0], sol.inliers[b, keep[b]])
+        torch.testing.assert_close(sub.R[0], sol.R[b], atol=1e-9, rtol=0)
+    # with hypotheses drawn too: masked correspondences are never counted
+    drawn = dro.pnp_ransac(x, uv, K, mask=keep, generator=torch.Generator().manual_seed(0))
+    assert not bool((drawn.inliers & ~keep).any()) and bool(drawn.converged.all())
+    assert float(dro.rotation_angle_between(drawn.R, R).max()) < 0.5
+    with pytest.raises(dro.ShapeError, match="mask"):
+        dro.pnp_ransac(x, uv, K, mask=keep[:, :5])
+    with pytest.raises(ValueError, match="mask"):
+        dro.pnp_ransac(x, uv, K, mask=keep.double())

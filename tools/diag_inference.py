@@ -9,7 +9,8 @@ Choose settings on a validation folder, never on the held-out pairs::
         --seed 3000 --split test
     python tools/diag_inference.py src/diffreg_ops/models/configs/reference.toml \\
         src/diffreg_ops/models/checkpoints/reference.pt --root data/synthetic/val \\
-        --set coarse_verify=0 --set coarse_verify=0.3,verify_threshold=3
+        --set coarse_verify=0 --set coarse_verify=0.3,verify_threshold=3 \\
+        --set "fine_verify=0.1;0.06;0.04"
 """
 
 from __future__ import annotations
@@ -30,7 +31,10 @@ def _overrides(text: str, config: Any) -> dict[str, Any]:
     for item in filter(None, text.split(",")):
         key, value = item.split("=", 1)
         old = getattr(config, key)
-        out[key] = value.lower() == "true" if isinstance(old, bool) else type(old)(value)
+        if isinstance(old, tuple):  # radii etc.: "0.1;0.06;0.04" ("" for the empty tuple)
+            out[key] = tuple(float(v) for v in value.split(";") if v)
+        else:
+            out[key] = value.lower() == "true" if isinstance(old, bool) else type(old)(value)
     return out
 
 

@@ -3,8 +3,9 @@
 It renders synthetic image / point cloud pairs (:class:`~diffreg_ops.data.SyntheticPairs`,
 scenes held out from training), registers them with the reference model's shipped
 checkpoint (:func:`~diffreg_ops.models.load_pretrained`: coarse matching verified with the
-image's depth, fine matching, DCT offsets, :func:`~diffreg_ops.pnp_ransac` with
-:func:`~diffreg_ops.bpnp` refinement), prints IR / FMR / RR / RRE / RTE and the time, and
+image's depth, fine matching, DCT offsets, the verified motion refit on the fine matches
+that agree with it in 3-D, :func:`~diffreg_ops.pnp_ransac` with :func:`~diffreg_ops.bpnp`
+refinement), prints IR / FMR / RR / RRE / RTE and the time, and
 writes a picture like the paper's qualitative figure: the image and the cloud side by side
 with the correspondences the pose was fitted to (the PnP inliers; green within 5 cm under
 the ground truth, red otherwise), and the cloud projected under the predicted pose over the
@@ -208,10 +209,16 @@ def run_demo(
     )
     seen = "RGB-D: the image and its own depth map" if rgbd else "RGB: the image only"
     print(f"  model input: {seen} (and the point cloud)")
-    if model.config.coarse_verify > 0:
+    cfg = model.config
+    if cfg.coarse_verify > 0:
         print("  reference model (shipped checkpoint): coarse matching -> verified with the")
-        print("  depth (one rigid motion of the patch pairs) -> fine matching -> DCT -> bpnp")
-        print(f"  refinement from it on the matches within {model.config.verify_threshold:g} px")
+        print("  depth (one rigid motion of the patch pairs) -> fine matching -> DCT ->")
+        if cfg.fine_verify:
+            radii = ", ".join(f"{100 * r:g}" for r in cfg.fine_verify)
+            print(f"  the motion refit on the fine matches within {radii} cm in 3-D -> bpnp")
+            print(f"  refinement from it on those within {cfg.verify_threshold:g} px")
+        else:
+            print(f"  bpnp refinement from it on the matches within {cfg.verify_threshold:g} px")
     else:
         print("  reference model (shipped checkpoint): coarse-to-fine matching -> DCT ->")
         print("  pnp_ransac -> bpnp refinement")

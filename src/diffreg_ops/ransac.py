@@ -18,7 +18,7 @@ from typing import NamedTuple
 
 import torch
 
-from ._checks import check_choice, check_correspondences, check_pose
+from ._checks import check_choice, check_correspondences, check_pose, check_shape
 from ._pnp_init import initial_pose
 from .pnp import Hessian, bpnp
 
@@ -95,6 +95,7 @@ def pnp_ransac(
     generator: torch.Generator | None = None,
     chunk_elements: int = 1 << 22,
     pose_init: tuple[torch.Tensor, torch.Tensor] | None = None,
+    mask: torch.Tensor | None = None,
 ) -> RansacSolution:
     """Batched PnP-RANSAC with a differentiable final refinement.
 
@@ -120,6 +121,9 @@ def pnp_ransac(
         pose_init: ``(R (B, 3, 3), t (B, 3))``, a pose found by other means (e.g. a
             rigid fit of depth-lifted matches, odometry): no hypotheses are drawn; the
             refinement rounds start from this pose and its inliers.
+        mask: :math:`(B, N)` bool, the correspondences that may be inliers (e.g. those a
+            depth check kept); the others are never counted nor refined on, like
+            non-finite ones. Default: all.
 
     Returns:
         A :class:`RansacSolution`; gradients flow from ``R``, ``t``, ``rvec`` and ``cost`` to
@@ -153,6 +157,12 @@ def pnp_ransac(
         raise ValueError(f"confidence: must be in (0, 1), got {confidence}")
     if pose_init is not None:
         check_pose(*pose_init, ("pose_init[0]", "pose_init[1]"), dims, points_3d, "points_3d")
+    if mask is not None:
+        check_shape(mask, "mask", ("B", "N"), dims)
+        if mask.dtype != torch.bool or mask.device != points_3d.device:
+            raise ValueError(
+                f"mask: expected bool on {points_3d.device}, got {mask.dtype} on {mask.device}"
+            )
     dev, f64 = points_3d.device, torch.float64
 
     with torch.no_grad():
@@ -160,6 +170,8 @@ def pnp_ransac(
         uv = points_2d.detach().to(f64).transpose(1, 2)
         Kd = Kb.detach().to(f64)
         finite = torch.isfinite(x).all(1) & torch.isfinite(uv).all(1)
+        if mask is not None:
+            finite = finite & mask
         x = torch.where(finite[:, None], x, torch.zeros_like(x))
         uv = torch.where(finite[:, None], uv, torch.zeros_like(uv))
         Kd = torch.where(torch.isfinite(Kd), Kd, torch.eye(3, dtype=f64, device=dev))

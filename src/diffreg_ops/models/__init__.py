@@ -46,7 +46,7 @@ from .train import (
     train,
 )
 from .train_prior import PriorTrainConfig, load_prior_config, train_prior
-from .verification import VerifiedPairs, kabsch, rigid_ransac, verify_patch_pairs
+from .verification import VerifiedPairs, kabsch, refit_rigid, rigid_ransac, verify_patch_pairs
 
 __all__ = [
     "CoarseAttention",
@@ -88,6 +88,7 @@ __all__ = [
     "patch_overlaps",
     "patch_pixels",
     "pose_prior_logits",
+    "refit_rigid",
     "rigid_ransac",
     "save_checkpoint",
     "save_trained_prior",

@@ -53,6 +53,7 @@ INFERENCE_KEYS = (
     "verify_candidates",
     "verify_hypotheses",
     "verify_threshold",
+    "fine_verify",
     "ransac_threshold",
     "ransac_hypotheses",
     "test_patches",
@@ -108,6 +109,11 @@ class ModelConfig:
         verify_threshold: pixels: with the verification, PnP-RANSAC draws no hypotheses;
             BPnP refines from the verified motion on the correspondences it reprojects
             within this threshold (``pose_init`` of :func:`~diffreg_ops.pnp_ransac`).
+        fine_verify: inference, with ``coarse_verify`` only: metres, the shrinking radii
+            of the fine verification (:func:`~diffreg_ops.models.refit_rigid`): the
+            verified motion is refit on the fine matches whose depth-lifted pixels it maps
+            within each radius in turn, and BPnP refines from that motion on the matches
+            within the last radius (and ``verify_threshold`` pixels); ``()``: off.
         hessian: ``"exact"`` or ``"gauss_newton"``, the BPnP backward.
         ransac_threshold: pixels, RANSAC's inlier threshold at inference.
         ransac_hypotheses: RANSAC hypotheses at inference.
@@ -158,6 +164,7 @@ class ModelConfig:
     verify_candidates: int = 256
     verify_hypotheses: int = 1024
     verify_threshold: float = 4.0
+    fine_verify: tuple[float, ...] = ()
     hessian: str = "exact"
     ransac_threshold: float = 3.0
     ransac_hypotheses: int = 512
@@ -189,6 +196,11 @@ class ModelConfig:
             raise ValueError(f"coarse_verify: expected >= 0, got {self.coarse_verify!r}")
         if self.coarse_verify > 0 and self.image_input != "rgbd":
             raise ValueError("coarse_verify: needs image_input = 'rgbd' (lifted patch centres)")
+        self.fine_verify = tuple(float(r) for r in self.fine_verify)
+        if not all(r > 0 for r in self.fine_verify):
+            raise ValueError(f"fine_verify: expected positive radii, got {self.fine_verify!r}")
+        if self.fine_verify and not self.coarse_verify > 0:
+            raise ValueError("fine_verify: needs coarse_verify > 0 (it refits the verified motion)")
         self.csd_t_range = (float(self.csd_t_range[0]), float(self.csd_t_range[1]))
 
     @classmethod
@@ -201,4 +213,5 @@ class ModelConfig:
         """Plain values (checkpoint-safe)."""
         d = asdict(self)
         d["csd_t_range"] = list(self.csd_t_range)
+        d["fine_verify"] = list(self.fine_verify)
         return d

@@ -24,6 +24,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from ..camera import backproject_pixels
 from ..csd import ControlSideScoreDistillation
 from ..dct import DeformableCorrespondenceTuning
 from ..losses import coarse_circle_loss, fine_circle_loss, offset_loss
@@ -46,7 +47,7 @@ from .matching import (
     set_features,
 )
 from .prior import StandInDepthPrior
-from .verification import verify_patch_pairs
+from .verification import refit_rigid, verify_patch_pairs
 
 __all__ = ["Encoding", "ModelConfig", "ModelOutput", "ReferenceModel", "Registration"]
 
@@ -577,17 +578,32 @@ class ReferenceModel(nn.Module):
         x, offsets = self._offsets(e, corr, points, K)
         if cfg.use_dct if use_dct is None else use_dct:
             x = x + offsets
+        pixels = corr.pixels.expand(b, -1, -1)
         # with a verified rigid motion, BPnP refines from it on the matches it reprojects
-        # within verify_threshold; otherwise PnP-RANSAC draws its own hypotheses
+        # within verify_threshold (and, with fine_verify, that agree with it in 3-D);
+        # otherwise PnP-RANSAC draws its own hypotheses
+        pose_init, mask = None, None
+        if verified is not None:
+            pose_init = (verified.R, verified.t)
+            if cfg.fine_verify:
+                assert depth is not None  # verified implies an rgbd model
+                s = ImageEncoder.stride
+                z = torch.gather(depth[:, 0, ::s, ::s].flatten(1), 1, corr.pixel_idx)
+                lifted = backproject_pixels(pixels, z, K)
+                R0, t0, mask = refit_rigid(
+                    x.detach(), lifted, *pose_init, cfg.fine_verify, valid=z > 0
+                )
+                pose_init = (R0, t0)
         sol = pnp_ransac(
             x,
-            corr.pixels.expand(b, -1, -1),
+            pixels,
             K,
             threshold=cfg.ransac_threshold if verified is None else cfg.verify_threshold,
             num_hypotheses=cfg.ransac_hypotheses,
             hessian=cfg.hessian,
             generator=generator,
-            pose_init=None if verified is None else (verified.R, verified.t),
+            pose_init=pose_init,
+            mask=mask,
         )
         return Registration(
             sol.R,

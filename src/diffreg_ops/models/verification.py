@@ -10,7 +10,9 @@ that agree with it first.
 
 The motion only *selects* matches. The pose still comes from PnP on the 2-D/3-D
 correspondences, so the verification changes which pairs reach PnP, not how the pose is
-solved.
+solved. :func:`refit_rigid` does the same at the fine level: it refits the verified motion
+on the pixel-point matches whose depth-lifted pixels it maps closely, over shrinking radii,
+so that PnP gets the matches that agree with the surface in 3-D, not only in the image.
 """
 
 from __future__ import annotations
@@ -21,7 +23,7 @@ import torch
 
 from .._checks import ShapeError, check_shape
 
-__all__ = ["VerifiedPairs", "kabsch", "rigid_ransac", "verify_patch_pairs"]
+__all__ = ["VerifiedPairs", "kabsch", "refit_rigid", "rigid_ransac", "verify_patch_pairs"]
 
 
 class VerifiedPairs(NamedTuple):
@@ -238,3 +240,66 @@ def verify_patch_pairs(
     key = flat + 2.0 * consistent.flatten(1).to(flat.dtype)  # scores <= 1: consistent first
     idx = key.topk(num, dim=1).indices
     return VerifiedPairs(idx // nc, idx % nc, torch.gather(consistent.flatten(1), 1, idx), R, t)
+
+
+def refit_rigid(
+    src: torch.Tensor,
+    dst: torch.Tensor,
+    R: torch.Tensor,
+    t: torch.Tensor,
+    radii: tuple[float, ...],
+    *,
+    valid: torch.Tensor | None = None,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Refit a rigid motion on the pairs it maps close, over shrinking radii.
+
+    For each radius ``r`` in turn: the valid pairs with ``||R s + t - d|| < r`` under the
+    current motion are refit by :func:`kabsch`, which gives the next motion (a sample with
+    fewer than 3 such pairs keeps its motion). A coarse start (e.g. the motion of
+    :func:`verify_patch_pairs`, good to a few centimetres) thus tightens onto the pairs that
+    agree with it, as in ICP with fixed correspondences.
+
+    Args:
+        src: :math:`(B, N, 3)` points (e.g. matched cloud points).
+        dst: :math:`(B, N, 3)` their claimed images (e.g. the depth-lifted matched pixels).
+        R: :math:`(B, 3, 3)` the starting motion.
+        t: :math:`(B, 3)`.
+        radii: metres, one refit per radius (e.g. ``(0.1, 0.06, 0.04)``).
+        valid: :math:`(B, N)` bool, pairs that may be used (default: all).
+
+    Returns:
+        ``(R, t, inliers)``: the last motion, and :math:`(B, N)` bool, the valid pairs within
+        the last radius of it.
+
+    Raises:
+        ShapeError: bad shapes.
+        ValueError: empty ``radii`` or a non-positive radius.
+
+    Example:
+        >>> g = torch.Generator().manual_seed(0)
+        >>> src = torch.randn(1, 50, 3, generator=g)
+        >>> dst = src + torch.tensor([0.0, 0.0, 2.0])
+        >>> dst[:, :10] += 0.5  # 20 % outliers
+        >>> t0 = torch.tensor([[0.02, 0.0, 2.0]])  # 2 cm off
+        >>> R, t, inl = refit_rigid(src, dst, torch.eye(3)[None], t0, (0.1, 0.05))
+        >>> int(inl.sum()), bool(torch.allclose(t, torch.tensor([[0.0, 0.0, 2.0]]), atol=1e-5))
+        (40, True)
+    """
+    dims = check_shape(src, "src", ("B", "N", 3))
+    check_shape(dst, "dst", ("B", "N", 3), dims)
+    check_shape(R, "R", ("B", 3, 3), dims)
+    check_shape(t, "t", ("B", 3), dims)
+    if not radii or not all(r > 0 for r in radii):
+        raise ValueError(f"radii: expected one or more positive radii, got {radii!r}")
+    if valid is None:
+        valid = torch.ones(src.shape[:2], dtype=torch.bool, device=src.device)
+    check_shape(valid, "valid", ("B", "N"), dims)
+    dist = lambda R, t: (src @ R.transpose(-1, -2) + t[:, None] - dst).norm(dim=-1)
+    close = lambda R, t, r: (dist(R, t) < r) & valid
+    for r in radii:
+        inl = close(R, t, r)
+        R_fit, t_fit = kabsch(src, dst, inl.to(src.dtype))
+        enough = inl.sum(-1) >= 3
+        R = torch.where(enough[:, None, None], R_fit, R)
+        t = torch.where(enough[:, None], t_fit, t)
+    return R, t, close(R, t, radii[-1])
