@@ -169,11 +169,11 @@ def pnp_ransac(
         x = points_3d.detach().to(f64).transpose(1, 2)  # (B, 3, N)
         uv = points_2d.detach().to(f64).transpose(1, 2)
         Kd = Kb.detach().to(f64)
-        finite = torch.isfinite(x).all(1) & torch.isfinite(uv).all(1)
+        usable = torch.isfinite(x).all(1) & torch.isfinite(uv).all(1)  # finite, not masked
         if mask is not None:
-            finite = finite & mask
-        x = torch.where(finite[:, None], x, torch.zeros_like(x))
-        uv = torch.where(finite[:, None], uv, torch.zeros_like(uv))
+            usable = usable & mask
+        x = torch.where(usable[:, None], x, torch.zeros_like(x))
+        uv = torch.where(usable[:, None], uv, torch.zeros_like(uv))
         Kd = torch.where(torch.isfinite(Kd), Kd, torch.eye(3, dtype=f64, device=dev))
         # (a singular K, fx fy = 0, too: such a sample's hypotheses are meaningless, and the
         # final bpnp flags it)
@@ -181,7 +181,7 @@ def pnp_ransac(
         Kd = torch.where(singular, torch.eye(3, dtype=f64, device=dev), Kd)
 
         k, thr2 = sample_size, threshold * threshold
-        n_valid = finite.sum(-1).clamp_min(1)
+        n_valid = usable.sum(-1).clamp_min(1)
         # scoring in float32 (it only ranks hypotheses), with P = K [R | t] per hypothesis
         xh = torch.cat([x, torch.ones_like(x[:, :1])], 1).float()[:, None]  # (B, 1, 4, N)
         uvf = uv.float()[:, None]
@@ -213,7 +213,7 @@ def pnp_ransac(
             for h0 in range(0, H, step):
                 proj = P[:, h0 : h0 + step] @ xh  # (B, h, 3, N)
                 z = proj[:, :, 2]
-                ok = (z > 0) & finite[:, None]
+                ok = (z > 0) & usable[:, None]
                 zs = torch.where(ok, z, torch.ones_like(z))
                 err = (proj[:, :, 0] / zs - uvf[:, :, 0]).square() + (
                     proj[:, :, 1] / zs - uvf[:, :, 1]
@@ -234,7 +234,7 @@ def pnp_ransac(
             needed = math.log(1 - confidence) / torch.log1p(-(ratio**k)).clamp_max(-1e-300)
             if bool((needed <= drawn).all()):
                 break
-        inliers = (_squared_errors(x, uv, Kd, R0[:, None], t0[:, None])[:, 0] < thr2) & finite
+        inliers = (_squared_errors(x, uv, Kd, R0[:, None], t0[:, None])[:, 0] < thr2) & usable
 
     weights_dtype = points_3d.dtype
     sol = None
@@ -257,6 +257,6 @@ def pnp_ransac(
             t0 = torch.where(ok[:, None], sol.t.detach().to(f64), t0)
             if not last:
                 err = _squared_errors(x, uv, Kd, R0[:, None], t0[:, None])[:, 0]
-                inliers = torch.where(ok[:, None], (err < thr2) & finite, inliers)
+                inliers = torch.where(ok[:, None], (err < thr2) & usable, inliers)
     assert sol is not None  # refine_rounds >= 1
     return RansacSolution(sol.R, sol.t, sol.rvec, inliers, inliers.sum(-1), sol.cost, sol.converged)
