@@ -531,10 +531,12 @@ def test_batched_equals_per_image() -> None:
         )
 
 
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 @pytest.mark.parametrize("preset", ["freereg", "ip_basic", "diff2i2p", "multiscale"])
-def test_band_seams_do_not_change_the_result(monkeypatch, preset: str) -> None:
+def test_band_seams_do_not_change_the_result(monkeypatch, preset: str, dtype: torch.dtype) -> None:
     """Bands of 8 rows (many seams, inside and between the maps of a batch) give the
-    value (with and without a gradient) and the gradient of one band per stage."""
+    value (with and without a gradient) and the gradient of one band per stage, bit for
+    bit (so the band heights may be chosen for speed alone)."""
 
     def densify(x: torch.Tensor) -> torch.Tensor:
         if preset == "multiscale":
@@ -542,7 +544,7 @@ def test_band_seams_do_not_change_the_result(monkeypatch, preset: str) -> None:
         return dro.densify_depth(x, preset=preset, extrapolate=True)
 
     def run() -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        x = sparse_maps(2, 90, 70, 0.08, seed=4, dtype=torch.float64) * 4.0
+        x = sparse_maps(2, 90, 70, 0.08, seed=4, dtype=dtype) * 4.0
         plain = densify(x)
         out = densify(x.requires_grad_())
         (g,) = torch.autograd.grad((out * torch.linspace(0, 1, out.numel()).view_as(out)).sum(), x)
@@ -633,8 +635,50 @@ def test_module_equals_function() -> None:
 
 
 def test_merge_programs_are_pruned() -> None:
-    assert len(mo.merge_program(5, 5, tuple(range(10))).ops) == 26
-    assert len(mo.merge_program(10, 10, tuple(range(7, 13))).ops) == 36
+    full = mo.merge_program(5, 5, tuple(range(10)))
+    mid = mo.merge_program(10, 10, tuple(range(7, 13)))
+    assert (len(full.ops), len(mid.ops)) == (26, 36)
+    assert (full.n_buffers, mid.n_buffers) == (11, 8)  # buffers reused once their wire is dead
+
+
+@pytest.mark.parametrize(("m", "n", "ranks"), [(5, 5, tuple(range(10))), (10, 10, (7, 8, 12))])
+def test_merge_program_selects_the_ranks_of_the_merge(
+    m: int, n: int, ranks: tuple[int, ...]
+) -> None:
+    g = torch.Generator().manual_seed(3)
+    a = torch.randint(0, 6, (m, 40), generator=g).float().sort(0).values
+    b = torch.randint(0, 6, (n, 40), generator=g).float().sort(0).values
+    out = mo.run_program(mo.merge_program(m, n, ranks), [*a, *b], mo.NoScratch(a))
+    ref = torch.cat([a, b]).sort(0).values[list(ranks)]
+    assert torch.equal(torch.stack(out), ref)
+
+
+@pytest.mark.parametrize(("radius", "then_square"), [(1, 1), (2, 2), (3, 2), (2, 3), (0, 2)])
+def test_diamond_then_square_equals_crosses_then_the_square(radius: int, then_square: int) -> None:
+    g = torch.Generator().manual_seed(radius * 5 + then_square)
+    h = radius + then_square
+    x = torch.rand(17 + 2 * h, 23 + 2 * h, generator=g)
+    ws = mo.NoScratch(x)
+    v = x
+    for _ in range(radius):
+        v = mo.cross(True, v, ws)
+    ref = mo.square(True, v, then_square, ws)
+    out = torch.empty(17, 23)
+    mo.diamond_then_square(x, radius, then_square, ws, out)
+    assert torch.equal(out, ref)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_squared_difference_rounds_as_sub_then_square(dtype: torch.dtype) -> None:
+    """The bilateral weights' one-pass ``(b - a)^2`` (the ``mse_loss`` kernel) is bit for bit
+    ``sub`` then ``square``."""
+    g = torch.Generator().manual_seed(2)
+    a = torch.rand(100_003, generator=g, dtype=dtype) * 100
+    b = torch.rand(100_003, generator=g, dtype=dtype) * 100
+    b[::2] = a[::2] + torch.randn(50_002, generator=g, dtype=dtype) * 1e-3
+    ref = torch.sub(b, a).square_()
+    assert torch.equal(bl._squared_difference(a, b), ref)
+    assert torch.equal(bl._squared_difference(a, b, torch.empty_like(a)), ref)
 
 
 # ---------------------------------------------------------------- devices

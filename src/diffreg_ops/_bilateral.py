@@ -62,12 +62,22 @@ def _half_taps(radius: int, sigma_space: float) -> tuple[tuple[int, int, float],
     return tuple((i, j, s) for i, j, s in disc_taps(radius, sigma_space) if (i, j) > (0, 0))
 
 
+def _squared_difference(a: Tensor, b: Tensor, out: Tensor | None = None) -> Tensor:
+    """``(b - a)^2`` in one pass over the maps: the elementwise kernel of ``mse_loss``
+    (reduction 0, none) rounds the difference and then its square, as ``sub`` and
+    ``square`` do, without writing and rereading the difference."""
+    if out is None:
+        return torch.ops.aten.mse_loss(b, a, 0)
+    return torch.ops.aten.mse_loss.out(b, a, 0, out=out)
+
+
 def _pairs(
     p: Tensor,
     radius: int,
     sigma_color: float,
     sigma_space: float,
     saved: tuple[Tensor, ...] | None = None,
+    buf: Tensor | None = None,
 ) -> Iterator[tuple[Tensor, tuple[Tensor, Tensor, Tensor, Tensor], tuple[slice, slice]]]:
     """For each pair of taps ``(+o, -o)`` of the padded maps ``p`` (pad ``radius``): the
     pair's weights over its box, ``(w+, v+, w-, v-)`` (each interior pixel's weight and
@@ -75,7 +85,8 @@ def _pairs(
     of the pair ``(q, q + o)`` serves both pixels, ``q``'s tap ``+o`` and ``(q + o)``'s tap
     ``-o``, so a pair costs one ``exp``, computed over the box of the ``q`` that either
     needs (reflected pixels included), or taken from ``saved`` (the boxes of an earlier
-    call on the same ``p``)."""
+    call on the same ``p``). With ``buf`` (a flat tensor of at least :func:`_box_elems`
+    elements) every pair's weights are written there, each valid until the next pair."""
     r = radius
     H, W = p.shape[-2] - 2 * r, p.shape[-1] - 2 * r
     c = -0.5 / sigma_color**2
@@ -86,10 +97,11 @@ def _pairs(
         h, w_ = H + i, W + abs(j)
         a = p[:, r0 : r0 + h, c0 : c0 + w_]
         b = p[:, r0 + i : r0 + i + h, c0 + j : c0 + j + w_]
-        if saved is None:
-            wq = torch.sub(b, a).square_().mul_(c).add_(math.log(s)).clamp_(min=lo).exp_()
-        else:
+        if saved is not None:
             wq = saved[n]
+        else:
+            out = None if buf is None else buf[: a.numel()].view(a.shape)
+            wq = _squared_difference(a, b, out).mul_(c).add_(math.log(s)).clamp_(min=lo).exp_()
         at_p = (slice(i, i + H), slice(r - c0, r - c0 + W))  # q = p: p's tap +o
         at_back = (slice(0, H), slice(r - c0 - j, r - c0 - j + W))  # q = p - o: tap -o
         taps = (
@@ -101,6 +113,13 @@ def _pairs(
         yield wq, taps, (slice(r + i, r + i + H), slice(r + j, r + j + W))
 
 
+def _box_elems(p: Tensor, radius: int) -> int:
+    """Elements of the largest pair box of the padded maps ``p`` (at most ``radius`` more
+    rows and columns than the interior)."""
+    H, W = p.shape[-2] - 2 * radius, p.shape[-1] - 2 * radius
+    return p.shape[0] * (H + radius) * (W + radius)
+
+
 def _sums(
     p: Tensor,
     radius: int,
@@ -108,37 +127,52 @@ def _sums(
     sigma_space: float,
     den: Tensor,
     keep: list[Tensor] | None = None,
+    ws: mo.Scratch | mo.NoScratch | None = None,
 ) -> Tensor:
     """``sum_q w_pq x_q`` over the interior of the padded maps ``p``; ``sum_q w_pq`` is
     added to ``den`` (which holds the centre's weight, 1), and each pair's weights are
-    appended to ``keep`` when given."""
+    appended to ``keep`` when given. Given ``ws`` and no ``keep``, the sum and the weights
+    live in ``ws`` (the caller puts the sum back): a fresh band-sized tensor per pair
+    costs its page faults."""
     r = radius
-    num = p[:, r:-r, r:-r].clone()
-    for wq, (wf, vf, wb, vb), _ in _pairs(p, r, sigma_color, sigma_space):
+    centre = p[:, r:-r, r:-r]
+    if ws is None or keep is not None:
+        num, buf = centre.clone(), None
+    else:
+        num = ws.get(tuple(centre.shape)).copy_(centre)
+        buf = ws.get((_box_elems(p, r),))
+    for wq, (wf, vf, wb, vb), _ in _pairs(p, r, sigma_color, sigma_space, buf=buf):
         num.addcmul_(wf, vf).addcmul_(wb, vb)
         den.add_(wf).add_(wb)
         if keep is not None:
             keep.append(wq)
+    if buf is not None and ws is not None:
+        ws.put(buf)
     return num
 
 
-# rows per band on the CPU: a band's maps stay in the L2 cache (as in _morphology)
-_BAND_BYTES = 256 * 1024
+# least bytes per band on the CPU (mo.band_rows), as for the banded stages
+_BAND_BYTES = mo.BAND_BYTES
 
 
 def _forward(
     x: Tensor, radius: int, sigma_color: float, sigma_space: float
 ) -> tuple[Tensor, Tensor]:
-    """``(y, sum_q w_pq)``, in bands of rows on the CPU."""
-    r, (H, W) = radius, x.shape[-2:]
+    """``(y, sum_q w_pq)``, in bands of rows on the CPU (their temporaries in the scratch
+    arena of :mod:`diffreg_ops._morphology`)."""
+    r, (B, H, W) = radius, x.shape
     p = mo.pad_reflect101(x, r)
     y, den = torch.empty_like(x), torch.ones_like(x)
-    rows = max(8, _BAND_BYTES // (W * x.element_size())) if x.device.type == "cpu" else H
+    rows = H
+    if x.device.type == "cpu":
+        rows = mo.band_rows(H, B * W * x.element_size(), _BAND_BYTES)
+    ws = mo.Scratch.for_band(x, _box_elems(p[:, : rows + 2 * r], r)) or mo.NoScratch(x)
     for r0 in range(0, H, rows):
         r1 = min(r0 + rows, H)
         d = den[:, r0:r1]
-        num = _sums(p[:, r0 : r1 + 2 * r], r, sigma_color, sigma_space, d)
+        num = _sums(p[:, r0 : r1 + 2 * r], r, sigma_color, sigma_space, d, ws=ws)
         torch.div(num, d, out=y[:, r0:r1])
+        ws.put(num)
     return y, den
 
 
@@ -208,9 +242,10 @@ def stage_bilateral(
 
     def fn(x: Tensor, out: Tensor, domain: mo.Domain, ws: mo.Scratch | mo.NoScratch) -> None:
         r = radius
-        den = torch.ones_like(x[None, r:-r, r:-r])
-        num = _sums(x[None], r, sigma_color, sigma_space, den)
+        den = ws.get((1, x.shape[0] - 2 * r, x.shape[1] - 2 * r)).fill_(1)
+        num = _sums(x[None], r, sigma_color, sigma_space, den, ws=ws)
         mo.invert(num.div_(den)[0], max_depth, domain, ws, out)
+        ws.put(num, den)
 
     return fn
 

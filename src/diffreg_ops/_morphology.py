@@ -46,10 +46,12 @@ Tensor = torch.Tensor
 # dilation) reads 5 pixels around each output, and the median needs one spare row. A Frame
 # for a wider structuring element pads by its radius.
 PAD = 5
-# Bytes per band tensor on CPU. Smaller bands keep the median's two dozen live temporaries
-# in L2, larger ones pay less per-op overhead (a few microseconds of Python per op). On the
-# 1 MiB-L2 EPYC VM of benchmarks/RESULTS.md, 768 KiB ran fill_in_fast 25-35 % faster than
-# 256 KiB (which had been best on a 2 MiB-L2 core) and within noise of 1 MiB.
+# Least bytes per band tensor on CPU (band_rows: as few bands as keep each at least this,
+# so up to twice it). Smaller bands keep the median's live temporaries nearer the cache,
+# larger ones pay less per-op overhead (a few microseconds of Python per op). On the 1
+# MiB-L2 EPYC VM of benchmarks/RESULTS.md, 768 KiB ran fill_in_fast 25-35 % faster than
+# 256 KiB (which had been best on a 2 MiB-L2 core); there, folding the short last band
+# into equal ones (375x1242: 2 bands instead of 3; 480x640: 1 instead of 2) gained 5-7 %.
 BAND_BYTES = 768 * 1024
 
 _I64_MIN = -(2**63)
@@ -247,13 +249,41 @@ class NoScratch:
 
 @dataclass(frozen=True)
 class Program:
-    """A pruned comparator network: ``ops`` are ``(is_max, a, b, out)`` on wire ids."""
+    """A pruned comparator network: ``ops`` are ``(is_max, a, b, out)`` on wire ids (the
+    inputs are wires ``0 .. n_inputs - 1``, op ``k`` writes wire ``n_inputs + k``), each op's
+    result kept in the buffer ``buffers[k]`` of ``n_buffers``."""
 
-    n_wires: int
     n_inputs: int
     ops: tuple[tuple[bool, int, int, int], ...]
     outputs: tuple[int, ...]
-    frees: tuple[tuple[int, ...], ...]  # intermediate wires last read by each op
+    buffers: tuple[int, ...]
+    n_buffers: int
+
+
+def _assign_buffers(
+    ops: Sequence[tuple[bool, int, int, int]], n_inputs: int, outputs: Sequence[int]
+) -> tuple[tuple[int, ...], int]:
+    """A buffer for each op's result, reused once the wire it holds is dead: a wire last
+    read by an op frees its buffer for that op's own result (an elementwise op may write
+    over its input), outputs keep theirs to the end. A dozen live buffers instead of one
+    per wire keep the band's working set small and spare the scratch bookkeeping."""
+    last: dict[int, int] = {}
+    for k, (_, a, b, _) in enumerate(ops):
+        last[a] = last[b] = k
+    free: list[int] = []
+    held: dict[int, int] = {}
+    buffers = []
+    n_buffers = 0
+    for k, (_, a, b, o) in enumerate(ops):
+        for wire in {a, b}:
+            if wire >= n_inputs and last[wire] == k and wire not in outputs:
+                free.append(held.pop(wire))
+        if not free:
+            free.append(n_buffers)
+            n_buffers += 1
+        held[o] = free.pop()
+        buffers.append(held[o])
+    return tuple(buffers), n_buffers
 
 
 @cache
@@ -297,7 +327,7 @@ def merge_program(m: int, n: int, ranks: tuple[int, ...]) -> Program:
     a = list(range(m)) + [inf] * (size - m)
     b = list(range(m, m + n)) + [inf] * (size - n)
     merged = [w for w in oe_merge(a, b) if w != inf]
-    outputs = tuple(merged[r] for r in ranks)
+    outputs = [merged[r] for r in ranks]
     need = set(outputs)
     kept = []
     for o in reversed(ops):
@@ -305,28 +335,28 @@ def merge_program(m: int, n: int, ranks: tuple[int, ...]) -> Program:
             kept.append(o)
             need.update(o[1:3])
     kept.reverse()
-    last: dict[int, int] = {}
+    # renumber the kept ops' results: op k writes wire m + n + k
+    wire = {w: w for w in range(m + n)}
     for k, o in enumerate(kept):
-        last[o[1]] = last[o[2]] = k
-    frees: list[list[int]] = [[] for _ in kept]
-    for wire, k in last.items():
-        if wire >= m + n and wire not in outputs:
-            frees[k].append(wire)
-    return Program(counter[0], m + n, tuple(kept), outputs, tuple(tuple(f) for f in frees))
+        wire[o[3]] = m + n + k
+    kept = [(f, wire[a_], wire[b_], wire[o]) for f, a_, b_, o in kept]
+    outs = tuple(wire[o] for o in outputs)
+    buffers, n_buffers = _assign_buffers(kept, m + n, outs)
+    return Program(m + n, tuple(kept), outs, buffers, n_buffers)
 
 
 def run_program(prog: Program, wires: Sequence[Tensor], ws: Scratch | NoScratch) -> list[Tensor]:
-    """Run ``prog`` on ``wires``; intermediates live in ``ws`` and are returned to it as
-    soon as they are dead. The outputs belong to the caller (``ws.put`` them)."""
-    w: list[Tensor] = list(wires)
-    w.extend([wires[0]] * (prog.n_wires - len(wires)))  # placeholders, all overwritten
-    shape = wires[0].shape
-    for (is_max, a, b, o), dead in zip(prog.ops, prog.frees, strict=True):
-        f = torch.maximum if is_max else torch.minimum
-        w[o] = f(w[a], w[b], out=ws.get(shape))
-        for d in dead:
-            ws.put(w[d])
-    return [w[o] for o in prog.outputs]
+    """Run ``prog`` on ``wires``, its intermediates in ``prog.n_buffers`` tensors of ``ws``.
+    The outputs belong to the caller (``ws.put`` them)."""
+    shape = tuple(wires[0].shape)
+    bufs = [ws.get(shape) for _ in range(prog.n_buffers)]
+    w = [*wires, *(bufs[i] for i in prog.buffers)]
+    for is_max, a, b, o in prog.ops:
+        (torch.maximum if is_max else torch.minimum)(w[a], w[b], out=w[o])
+    outputs = [w[o] for o in prog.outputs]
+    kept = {id(t) for t in outputs}
+    ws.put(*(t for t in bufs if id(t) not in kept))
+    return outputs
 
 
 _MERGE_5_5 = merge_program(5, 5, tuple(range(10)))
@@ -368,6 +398,15 @@ def fold_reflect101(gp: Tensor, x: Tensor, r: int) -> Tensor:
     return gp.new_zeros(gp.shape[0], H, W).index_add_(2, cols, g)
 
 
+def band_rows(total: int, row_bytes: int, least_bytes: int) -> int:
+    """Rows per band for ``total`` rows: as few bands as keep each at least ``least_bytes``
+    (and 8 rows), of equal heights. A band costs a few hundred op dispatches whatever its
+    height, so a short last band would be mostly overhead."""
+    least = max(8, least_bytes // row_bytes)
+    n_bands = max(1, total // least)
+    return -(-total // n_bands)
+
+
 class Frame:
     """Geometry of the shared padded buffers for a batch of ``(H, W)`` maps."""
 
@@ -387,8 +426,13 @@ class Frame:
         return buf[:, P : P + self.H, P : P + self.W]
 
     def bands(self, even: bool, itemsize: int) -> Iterator[tuple[int, int]]:
-        """Row ranges ``[r0, r1)`` of the tall view covering every map's interior rows."""
-        rows = max(8, BAND_BYTES // (self.Wp * itemsize) // 2 * 2) if self.cpu else self.hi
+        """Row ranges ``[r0, r1)`` of the tall view covering every map's interior rows: on
+        the CPU :func:`band_rows` high (even), elsewhere one band."""
+        total = self.hi - self.lo
+        rows = total
+        if self.cpu:
+            rows = band_rows(total, self.Wp * itemsize, BAND_BYTES)
+            rows += rows % 2
         r0 = self.lo
         while r0 < self.hi:
             r1 = min(r0 + rows, self.hi)
@@ -529,38 +573,45 @@ def line(
     out: Tensor | None = None,
 ) -> Tensor:
     """Max (min) over a centred window of ``2 radius + 1`` along ``dim``; shrinks ``dim``."""
-    f = torch.maximum if is_max else torch.minimum
-    L = x.shape[dim] - 2
-    v = out if out is not None and radius == 1 else ws.get(_shape(x, dim, L))
-    f(x.narrow(dim, 0, L), x.narrow(dim, 1, L), out=v)
-    f(v, x.narrow(dim, 2, L), out=v)
-    for k in range(radius - 1):
-        L -= 2
-        last = k == radius - 2
-        w = out if out is not None and last else ws.get(_shape(x, dim, L))
-        f(v.narrow(dim, 0, L), v.narrow(dim, 2, L), out=w)
-        ws.put(v)
-        v = w
-    return v
+    return window(is_max, x, 2 * radius + 1, dim, ws, out)
 
 
 def line_doubling(is_max: bool, x: Tensor, radius: int, dim: int) -> Tensor:
-    """:func:`line` for wide windows: ``O(log radius)`` ops by doubling (allocates)."""
+    """:func:`line` outside the bands (allocates)."""
     return window(is_max, x, 2 * radius + 1, dim)
 
 
-def window(is_max: bool, x: Tensor, win: int, dim: int) -> Tensor:
+def window(
+    is_max: bool,
+    x: Tensor,
+    win: int,
+    dim: int,
+    ws: Scratch | NoScratch | None = None,
+    out: Tensor | None = None,
+) -> Tensor:
     """Max (min) over ``x[c : c + win]`` along ``dim`` for every ``c``; shrinks ``dim`` by
-    ``win - 1``. ``O(log win)`` ops by doubling (allocates)."""
+    ``win - 1``. By doubling, windows of 1, 2, 4, ... and one op for the rest: ``O(log
+    win)`` ops (3 for 5 or 7 taps). Intermediates live in ``ws`` (allocated without)."""
     f = torch.maximum if is_max else torch.minimum
-    w, v = 1, x
+    shifts = []
+    w = 1
     while 2 * w <= win:
-        L = v.shape[dim] - w
-        v = f(v.narrow(dim, 0, L), v.narrow(dim, w, L))
+        shifts.append(w)
         w *= 2
     if w < win:
-        L = v.shape[dim] - (win - w)
-        v = f(v.narrow(dim, 0, L), v.narrow(dim, win - w, L))
+        shifts.append(win - w)
+    if not shifts:  # a window of one
+        return x if out is None else out.copy_(x)
+    ws = ws or NoScratch(x)
+    v = x
+    for k, shift in enumerate(shifts):
+        L = v.shape[dim] - shift
+        last = k == len(shifts) - 1
+        t = out if out is not None and last else ws.get(_shape(v, dim, L))
+        f(v.narrow(dim, 0, L), v.narrow(dim, shift, L), out=t)
+        if v is not x:
+            ws.put(v)
+        v = t
     return v
 
 
@@ -596,25 +647,52 @@ def blend_fill(
     return torch.bitwise_xor(centre, filled, out=out)
 
 
+def diamond_then_square(
+    x: Tensor, radius: int, then_square: int, ws: Scratch | NoScratch, out: Tensor
+) -> None:
+    """Max over the diamond ``|i| + |j| <= radius`` dilated by the full square of radius
+    ``then_square`` (``s``), written to ``out``; ``x`` has ``radius + s`` more pixels on
+    every side. The element is the diamond dilated by the row of ``2 s + 1`` pixels (its
+    row offset ``i``, ``|i| <= radius``, a run of ``2 (s + radius - |i|) + 1`` pixels), then
+    by the column of ``2 s + 1``: one run of ``2 s + 1`` (by doubling), each wider run from
+    the last by one op, two ops per ring of the diamond, and the column window (12 ops for
+    radii 2 and 2, where the 3x3 crosses and then the square take 14)."""
+    f = torch.maximum
+    r, R, W = radius, x.shape[0], out.shape[1]
+    # column c of the run at step t is centred on column c + s + t of x
+    run = window(True, x, 2 * then_square + 1, 1, ws)
+    # the diamond of runs so far (radius t): row c is centred on row c + t of x
+    acc = run[:, r : r + W]
+    for t in range(1, r + 1):
+        grown = f(acc[:-2], acc[2:], out=ws.get((R - 2 * t, W)))
+        wider = f(run[:, :-2], run[:, 2:], out=ws.get((R, run.shape[1] - 2)))
+        ws.put(run)
+        if t > 1:
+            ws.put(acc)
+        f(grown, wider[t : R - t, r - t : r - t + W], out=grown)
+        run, acc = wider, grown
+    window(True, acc, 2 * then_square + 1, 0, ws, out)
+    ws.put(run, acc)
+
+
 def stage_dilate_diamond(radius: int, then_square: int) -> BandFn:
     """Dilation by the diamond ``|i| + |j| <= radius`` (``radius`` 3x3 crosses), optionally
-    followed by a full square dilation of radius ``then_square`` (halo: their sum). With
-    borders that ignore outside pixels the composition equals OpenCV's separate dilations:
-    the structuring elements are convex and symmetric, so every pixel pair linked through
-    an outside pixel is also linked through an inside one."""
+    followed by a full square dilation of radius ``then_square`` (halo: their sum), fused
+    into one element (:func:`diamond_then_square`). With borders that ignore outside pixels
+    the composition equals OpenCV's separate dilations: the structuring elements are
+    convex and symmetric, so every pixel pair linked through an outside pixel is also
+    linked through an inside one."""
 
     def fn(x: Tensor, out: Tensor, domain: Domain, ws: Scratch | NoScratch) -> None:
+        if then_square:
+            diamond_then_square(x, radius, then_square, ws, out)
+            return
         v = x
         for k in range(radius):
-            last = k == radius - 1 and not then_square
-            w = cross(True, v, ws, out if last else None)
+            w = cross(True, v, ws, out if k == radius - 1 else None)
             if v is not x:
                 ws.put(v)
             v = w
-        if then_square:
-            square(True, v, then_square, ws, out)
-            if v is not x:
-                ws.put(v)
 
     return fn
 
