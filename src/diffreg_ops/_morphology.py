@@ -564,23 +564,6 @@ def cross(is_max: bool, x: Tensor, ws: Scratch | NoScratch, out: Tensor | None =
     return f(t, x[1:-1, 2:], out=t)
 
 
-def line(
-    is_max: bool,
-    x: Tensor,
-    radius: int,
-    dim: int,
-    ws: Scratch | NoScratch,
-    out: Tensor | None = None,
-) -> Tensor:
-    """Max (min) over a centred window of ``2 radius + 1`` along ``dim``; shrinks ``dim``."""
-    return window(is_max, x, 2 * radius + 1, dim, ws, out)
-
-
-def line_doubling(is_max: bool, x: Tensor, radius: int, dim: int) -> Tensor:
-    """:func:`line` outside the bands (allocates)."""
-    return window(is_max, x, 2 * radius + 1, dim)
-
-
 def window(
     is_max: bool,
     x: Tensor,
@@ -619,8 +602,8 @@ def square(
     is_max: bool, x: Tensor, radius: int, ws: Scratch | NoScratch, out: Tensor | None = None
 ) -> Tensor:
     """Max (min) over the full ``(2r+1) x (2r+1)`` square, separably (columns, then rows)."""
-    h = line(is_max, x, radius, 1, ws)
-    v = line(is_max, h, radius, 0, ws, out)
+    h = window(is_max, x, 2 * radius + 1, 1, ws)
+    v = window(is_max, h, 2 * radius + 1, 0, ws, out)
     ws.put(h)
     return v
 
@@ -931,5 +914,5 @@ def extrapolate(v: Tensor, domain: Domain, radius: int, pad: str) -> Tensor:
     value = domain.lo if pad == "lo" else domain.zero
     p = v.new_full((B, H + 2 * r, W + 2 * r), value)
     p[:, r : r + H, r : r + W] = v
-    dil = line_doubling(True, line_doubling(True, p, r, 2), r, 1).contiguous()
+    dil = window(True, window(True, p, 2 * r + 1, 2), 2 * r + 1, 1).contiguous()
     return blend_fill(v, dil, domain, NoScratch(v), torch.empty_like(v))
