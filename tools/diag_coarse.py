@@ -41,9 +41,12 @@ def main() -> None:
     p.add_argument("checkpoint")
     p.add_argument("--every", type=int, default=5, help="use every k-th held-out pair")
     p.add_argument("--split", default="test", choices=("train", "test"))
+    p.add_argument("--root", help="held-out / validation folder (default: the config's)")
     a = p.parse_args()
     torch.set_num_threads(1)
     _, data_cfg, _ = load_config(a.config)
+    if a.root:
+        data_cfg.test_root = a.root
     model, _ = load_checkpoint(a.checkpoint)
     full = make_dataset(data_cfg, a.split)
     idx = list(range(0, len(full), a.every))
