@@ -11,6 +11,13 @@ Choose settings on a validation folder, never on the held-out pairs::
         src/diffreg_ops/models/checkpoints/reference.pt --root data/synthetic/val \\
         --set coarse_verify=0 --set coarse_verify=0.3,verify_threshold=3 \\
         --set "fine_verify=0.1;0.06;0.04"
+
+``--depth-error`` hands the RGB-D model a degraded depth map (every row): the sensor depth
+times ``exp(n)``, ``n`` a smooth random field (bilinear from a 4 x 5 grid of normal values
+of standard deviation ``--depth-error``; per pixel about 0.8 of it), times a global factor
+``--depth-scale``, zeros kept. It measures how good a depth estimate (a monocular
+network's, for an RGB-only model) must be for the RGB-D pipeline to register. The metrics
+still use the true depth.
 """
 
 from __future__ import annotations
@@ -38,6 +45,27 @@ def _overrides(text: str, config: Any) -> dict[str, Any]:
     return out
 
 
+def degrade_depth(
+    depth: torch.Tensor, error: float, scale: float, generator: torch.Generator
+) -> torch.Tensor:
+    """``depth`` (B, 1, H, W) times ``scale * exp(n)``, ``n`` bilinear from a 4 x 5 grid of
+    normal values of standard deviation ``error``."""
+    b, _, h, w = depth.shape
+    coarse = torch.randn(b, 1, 4, 5, generator=generator, dtype=depth.dtype) * error
+    n = torch.nn.functional.interpolate(coarse, size=(h, w), mode="bilinear", align_corners=True)
+    return depth * scale * torch.exp(n)
+
+
+def _with_depth_error(model: ReferenceModel, error: float, scale: float) -> None:
+    """Make ``model.register`` see the degraded depth (a fixed seed per row)."""
+    register, gen = model.register, torch.Generator().manual_seed(0)
+
+    def degraded(image, points, K, depth=None, **kw):  # type: ignore[no-untyped-def]
+        return register(image, points, K, degrade_depth(depth, error, scale, gen), **kw)
+
+    model.register = degraded  # type: ignore[method-assign]
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("config")
@@ -45,6 +73,8 @@ def main() -> None:
     ap.add_argument("--root", help="held-out / validation folder (default: the config's)")
     ap.add_argument("--set", action="append", default=[], help="key=value,... (one row each)")
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--depth-error", type=float, default=0.0, help="smooth log-depth error std")
+    ap.add_argument("--depth-scale", type=float, default=1.0, help="global depth factor")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     _, data_cfg, train_cfg = load_config(args.config)
@@ -58,6 +88,8 @@ def main() -> None:
         cfg = dataclasses.replace(base.config, **_overrides(row, base.config))
         model = ReferenceModel(cfg)
         model.load_state_dict(base.state_dict())
+        if args.depth_error > 0 or args.depth_scale != 1.0:
+            _with_depth_error(model, args.depth_error, args.depth_scale)
         t0 = time.perf_counter()
         s = evaluate(model, data, batch_size=train_cfg.eval_batch_size, progress=False).summary()
         print(
