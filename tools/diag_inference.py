@@ -82,13 +82,16 @@ def main() -> None:
         data_cfg.test_root = args.root
     data = make_dataset(data_cfg, "test")
     base, _ = load_checkpoint(args.checkpoint)
+    degraded = args.depth_error > 0 or args.depth_scale != 1.0
+    if degraded and base.config.image_input != "rgbd":
+        ap.error("--depth-error / --depth-scale need an RGB-D checkpoint")
     print(f"{len(data)} pairs of {data_cfg.test_root}; checkpoint {args.checkpoint}")
     print(f"{'setting':48s} {'PIR':>6s} {'IR':>6s} {'FMR':>6s} {'RR':>6s} {'RRE':>6s} {'RTE':>6s}")
     for row in args.set or [""]:
         cfg = dataclasses.replace(base.config, **_overrides(row, base.config))
         model = ReferenceModel(cfg)
         model.load_state_dict(base.state_dict())
-        if args.depth_error > 0 or args.depth_scale != 1.0:
+        if degraded:
             _with_depth_error(model, args.depth_error, args.depth_scale)
         t0 = time.perf_counter()
         s = evaluate(model, data, batch_size=train_cfg.eval_batch_size, progress=False).summary()
