@@ -155,6 +155,25 @@ def test_load_errors_name_the_folder(tmp_path: Path) -> None:
         load_trained_prior(tmp_path)
 
 
+def test_a_missing_or_truncated_weights_file_is_named(tmp_path: Path) -> None:
+    from diffreg_ops.models.train import CheckpointError
+
+    _saved_tiny(tmp_path / "p")
+    weights = tmp_path / "p" / "unet" / "diffusion_pytorch_model.safetensors"
+    data = weights.read_bytes()
+    weights.write_bytes(data[: len(data) // 2])
+    with pytest.raises(CheckpointError, match=r"unet/diffusion_pytorch_model\.safetensors: not a"):
+        load_trained_prior(tmp_path / "p")
+    weights.unlink()  # and no pickled .bin fallback either: the missing file is named
+    with pytest.raises(FileNotFoundError, match=r"missing unet/diffusion_pytorch_model\.safe"):
+        load_trained_prior(tmp_path / "p")
+    weights.write_bytes(data)
+    embeds = tmp_path / "p" / "prompt_embeds.safetensors"
+    embeds.write_bytes(embeds.read_bytes()[:20])
+    with pytest.raises(CheckpointError, match="prompt_embeds.safetensors: not a readable"):
+        load_trained_prior(tmp_path / "p")
+
+
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 def test_csd_runs_on_the_loaded_prior(tmp_path: Path, dtype: torch.dtype) -> None:
     _saved_tiny(tmp_path / "p")
@@ -214,10 +233,13 @@ def test_train_prior_smoke_and_resume(tmp_path: Path, capsys: pytest.CaptureFixt
     assert info["step"] == 4 and info["config"]["latent_size"] == [12, 16]
     prior, _, _ = load_trained_prior(tmp_path / "run" / "prior")
     assert isinstance(prior, dro.DiffusersControlNetPrior)
-    # resume: two more steps continue the log and the step count
+    # resume: two more steps continue the log and the step count; a step logged after
+    # last.pt (a killed run) is cut, not repeated
+    with open(tmp_path / "run" / "log.jsonl", "a") as f:
+        f.write('{"step": 5, "loss": -1.0}\n')
     assert main(["train-prior", str(cfg), "--no-progress", "--steps", "6"]) == 0
     log = [json.loads(ln) for ln in (tmp_path / "run" / "log.jsonl").read_text().splitlines()]
-    assert [r["step"] for r in log][-2:] == [5, 6]
+    assert [r["step"] for r in log] == [1, 2, 3, 4, 5, 6] and log[4]["loss"] != -1.0
     state = torch.load(tmp_path / "run" / "last.pt", weights_only=True)
     assert state["step"] == 6
     assert json.loads((tmp_path / "run" / "prior" / "prior.json").read_text())["step"] == 6

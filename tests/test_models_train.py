@@ -103,11 +103,15 @@ def test_train_resumes_and_eval_prints_the_table(
     assert main(["train", str(cfg), "--steps", "1", "--no-progress"]) == 0
     ckpt = tmp_path / "run" / "last.pt"
     assert torch.load(ckpt, weights_only=True)["step"] == 1
+    # a run killed after logging steps 2 and 3 (the last one cut off) but before their
+    # checkpoint: the resumed run repeats them, so the log must not keep these lines
+    with open(tmp_path / "run" / "log.jsonl", "a") as log:
+        log.write('{"step": 2, "loss": -1.0}\n{"step": 3, "lo')
     assert main(["train", str(cfg), "--no-progress"]) == 0  # resumes at step 1, runs to 2
     state = torch.load(ckpt, weights_only=True)
     assert state["step"] == 2 and "optimizer" in state
     lines = [json.loads(x) for x in (tmp_path / "run" / "log.jsonl").read_text().splitlines()]
-    assert [x["step"] for x in lines] == [1, 2]
+    assert [x["step"] for x in lines] == [1, 2] and lines[1]["loss"] != -1.0
     assert {"loss", "coarse", "fine", "offset", "csd"} <= set(lines[0])
     capsys.readouterr()
     assert main(["eval", str(cfg), str(ckpt), "--no-progress"]) == 0
@@ -121,6 +125,44 @@ def test_train_resumes_and_eval_prints_the_table(
     out = capsys.readouterr().out
     for row in ("PIR (%)", "IR (%)", "FMR (%)", "RR (%)", "RRE (deg)", "2 pairs"):
         assert row in out
+
+
+def test_a_truncated_checkpoint_is_one_line_and_exit_2(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from diffreg_ops.models import ModelConfig, ReferenceModel, load_checkpoint, save_checkpoint
+    from diffreg_ops.models.train import CheckpointError
+
+    cfg = _config(tmp_path, "run")
+    whole = save_checkpoint(tmp_path / "whole.pt", ReferenceModel(load_config(cfg)[0]), step=3)
+    data = whole.read_bytes()
+    broken = tmp_path / "broken.pt"
+    broken.write_bytes(data[: len(data) // 2])
+    assert issubclass(CheckpointError, ValueError)
+    with pytest.raises(CheckpointError, match=r"broken\.pt: not a readable checkpoint"):
+        load_checkpoint(broken)
+
+    def one_line(command: list[str], name: str) -> str:
+        assert main(command) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and name in err and "Traceback" not in err
+        return err
+
+    err = one_line(["eval", str(cfg), str(broken), "--no-progress"], "broken.pt")
+    assert err.startswith("diffreg-ops eval: ") and "not a readable checkpoint" in err
+    # resume = true on a truncated last.pt: the same, before any training
+    (tmp_path / "run").mkdir()
+    (tmp_path / "run" / "last.pt").write_bytes(data[:100])
+    err = one_line(["train", str(cfg), "--no-progress"], "last.pt")
+    assert "not a readable checkpoint" in err and not (tmp_path / "run" / "log.jsonl").exists()
+    # a torch file of another kind, and a resume file of another architecture
+    torch.save({"weights": torch.zeros(2)}, tmp_path / "other.pt")
+    with pytest.raises(CheckpointError, match="other.pt: .*no model, model_config"):
+        load_checkpoint(tmp_path / "other.pt")
+    wider = ModelConfig.from_dict(load_config(cfg)[0].to_dict() | {"coarse_dim": 24})
+    save_checkpoint(tmp_path / "run" / "last.pt", ReferenceModel(wider), step=1)
+    err = one_line(["train", str(cfg), "--no-progress"], "last.pt")
+    assert "do not match the config's [model]" in err
 
 
 def test_eval_runs_the_checkpoint_with_the_configs_inference_settings(

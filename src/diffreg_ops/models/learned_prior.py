@@ -19,7 +19,9 @@ folder, without network access. diffusers is an optional dependency
 
 from __future__ import annotations
 
+import contextlib
 import json
+from collections.abc import Iterator
 from dataclasses import asdict, dataclass
 from importlib import resources
 from pathlib import Path
@@ -30,6 +32,7 @@ from torch import nn
 
 from .._checks import ShapeError, check_float, check_image_size, check_shape
 from ..csd_prior import DiffusersControlNetPrior, _require
+from ._checkpoint import CheckpointError
 from .config import from_table
 
 __all__ = [
@@ -248,6 +251,56 @@ def _shipped_folder() -> Path:
     return Path(str(resources.files("diffreg_ops.models").joinpath("checkpoints/prior")))
 
 
+# what save_trained_prior writes, relative to the folder
+_WEIGHTS = (
+    "unet/diffusion_pytorch_model.safetensors",
+    "controlnet/diffusion_pytorch_model.safetensors",
+)
+_FILES = (
+    _INFO,
+    "unet/config.json",
+    "controlnet/config.json",
+    "scheduler/scheduler_config.json",
+    _EMBEDS,
+    *_WEIGHTS,
+)
+
+
+def _check_prior_files(root: Path) -> None:
+    """Every file of a prior folder exists, and every safetensors file is whole.
+
+    diffusers' own errors name the subfolder at best; these name the file. Opening a
+    safetensors file reads only its header, which records the size the tensors need, so
+    a truncated file is found without loading it.
+    """
+    from safetensors import safe_open
+
+    if not (root / _INFO).is_file():
+        raise FileNotFoundError(f"folder: no trained prior in {root} (missing {_INFO})")
+    for rel in _FILES:
+        if not (root / rel).is_file():
+            raise FileNotFoundError(f"folder: the prior in {root} is incomplete (missing {rel})")
+    for rel in (*_WEIGHTS, _EMBEDS):
+        with _unreadable(root / rel), safe_open(str(root / rel), "pt"):
+            pass
+
+
+@contextlib.contextmanager
+def _unreadable(path: Path) -> Iterator[None]:
+    """Turn the readers' errors (OSError, safetensors' own) into a :class:`CheckpointError`."""
+    from safetensors import SafetensorError
+
+    try:
+        yield
+    except FileNotFoundError:
+        raise
+    except (OSError, ValueError, RuntimeError, SafetensorError) as exc:
+        lines = str(exc).strip().splitlines() or [type(exc).__name__]
+        raise CheckpointError(
+            f"{path}: not a readable checkpoint (truncated or corrupt: {lines[0][:120]})"
+        ) from exc
+
+
 def load_trained_prior(
     folder: str | Path | None = None,
     device: torch.device | str | None = None,
@@ -272,7 +325,8 @@ def load_trained_prior(
 
     Raises:
         ImportError: if diffusers is not installed.
-        FileNotFoundError: if ``folder`` holds no prior.
+        FileNotFoundError: if ``folder`` holds no prior, or one of its files is missing.
+        CheckpointError: one of its files is truncated or corrupt (the message names it).
 
     Example:
         >>> prior, to_latents, alphas = load_trained_prior()  # doctest: +SKIP
@@ -282,16 +336,28 @@ def load_trained_prior(
     from safetensors.torch import load_file
 
     root = _shipped_folder() if folder is None else Path(folder)
-    if not (root / _INFO).is_file():
-        raise FileNotFoundError(f"folder: no trained prior in {root} (missing {_INFO})")
-    meta = json.loads((root / _INFO).read_text())
-    config = PriorConfig.from_dict(meta["config"])
-    # low_cpu_mem_usage=False: the models are small; without it diffusers asks for accelerate
-    opts: dict[str, Any] = {"local_files_only": True, "low_cpu_mem_usage": False}
-    unet = diffusers.UNet2DConditionModel.from_pretrained(root / "unet", **opts)
-    controlnet = diffusers.ControlNetModel.from_pretrained(root / "controlnet", **opts)
-    scheduler = diffusers.DDPMScheduler.from_pretrained(root / "scheduler", local_files_only=True)
-    embeds = load_file(root / _EMBEDS)["prompt_embeds"]
+    _check_prior_files(root)
+    try:
+        config = PriorConfig.from_dict(json.loads((root / _INFO).read_text())["config"])
+    except (ValueError, TypeError, KeyError) as exc:
+        raise CheckpointError(f"{root / _INFO}: not a readable prior description ({exc})") from exc
+    # low_cpu_mem_usage=False: the models are small; without it diffusers asks for accelerate.
+    # use_safetensors=True: never fall back to a pickled diffusion_pytorch_model.bin
+    opts: dict[str, Any] = {
+        "local_files_only": True,
+        "low_cpu_mem_usage": False,
+        "use_safetensors": True,
+    }
+    with _unreadable(root / "unet"):
+        unet = diffusers.UNet2DConditionModel.from_pretrained(root / "unet", **opts)
+    with _unreadable(root / "controlnet"):
+        controlnet = diffusers.ControlNetModel.from_pretrained(root / "controlnet", **opts)
+    with _unreadable(root / "scheduler"):
+        scheduler = diffusers.DDPMScheduler.from_pretrained(
+            root / "scheduler", local_files_only=True
+        )
+    with _unreadable(root / _EMBEDS):
+        embeds = load_file(root / _EMBEDS)["prompt_embeds"]
     prior = DiffusersControlNetPrior(
         unet.eval().requires_grad_(False),
         controlnet.eval().requires_grad_(False),

@@ -39,10 +39,12 @@ from ..data import (
     SyntheticStream,
     collate_samples,
 )
+from ._checkpoint import CheckpointError, load_weights, read_checkpoint, truncate_log
 from .config import from_table, read_tables
 from .model import ModelConfig, ReferenceModel
 
 __all__ = [
+    "CheckpointError",
     "DataConfig",
     "PreparedPairs",
     "TrainConfig",
@@ -134,7 +136,8 @@ class TrainConfig:
         seed: seed of initialisation, sample order and random draws.
         log_every: steps between log lines.
         ckpt_every: steps between checkpoints (and at the end).
-        resume: continue from ``out_dir/last.pt`` when it exists.
+        resume: continue from ``out_dir/last.pt`` when it exists; ``log.jsonl`` is cut
+            back to its step (a run that starts at step 0 starts a new log).
         device: ``"auto"`` (CUDA when available), ``"cpu"`` or ``"cuda"``.
         threads: torch CPU threads per process (0: torch's default).
         eval_batch_size: batch size of :func:`evaluate`.
@@ -358,10 +361,16 @@ def load_checkpoint(
 
     Raises:
         FileNotFoundError: no such file.
+        CheckpointError: the file is not a readable checkpoint (truncated, corrupt, of
+            another kind, or weights that do not match its ``model_config``).
     """
-    state = torch.load(path, map_location=map_location, weights_only=True)
-    model = ReferenceModel(ModelConfig.from_dict(dict(state["model_config"])))
-    model.load_state_dict(state["model"])
+    state = read_checkpoint(path, map_location, keys=("model", "model_config"))
+    try:
+        config = ModelConfig.from_dict(dict(state["model_config"]))
+    except (TypeError, ValueError) as exc:
+        raise CheckpointError(f"{path}: not a readable checkpoint (model_config: {exc})") from exc
+    model = ReferenceModel(config)
+    load_weights(model, state["model"], path, "its model_config")
     return model.eval(), state
 
 
@@ -401,6 +410,8 @@ def train(
 
     Raises:
         ValueError: bad configs.
+        CheckpointError: ``resume`` and ``out_dir/last.pt`` is not a readable checkpoint
+            of this model (a :class:`ValueError`).
     """
     from tqdm import tqdm
 
@@ -437,8 +448,8 @@ def train(
     last = out / "last.pt"
     start = 0
     if train_cfg.resume and last.exists():
-        state = torch.load(last, map_location=device, weights_only=True)
-        model.load_state_dict(state["model"])
+        state = read_checkpoint(last, device, keys=("model", "step"))
+        load_weights(model, state["model"], last, "the config's [model] (resume = true)")
         if "optimizer" in state:
             opt.load_state_dict(state["optimizer"])
         start = int(state["step"])
@@ -458,6 +469,7 @@ def train(
     log = None
     if rank == 0:
         out.mkdir(parents=True, exist_ok=True)
+        truncate_log(out / "log.jsonl", start)
         log = open(out / "log.jsonl", "a")
     bar = tqdm(
         total=train_cfg.steps, initial=start, desc="train", disable=not progress or rank != 0

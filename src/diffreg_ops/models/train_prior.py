@@ -35,6 +35,7 @@ import torch
 from ..csd import depth_control_image
 from ..csd_prior import controlnet_unet
 from ..render import render_depth
+from ._checkpoint import load_weights, read_checkpoint, truncate_log
 from .config import from_table, read_tables
 from .learned_prior import PixelLatents, PriorConfig, build_prior_modules, save_trained_prior
 from .train import DataConfig, _stream_loader, resolve_device
@@ -66,7 +67,8 @@ class PriorTrainConfig:
         seed: seed of initialisation and of every random draw.
         log_every: steps between log lines.
         ckpt_every: steps between checkpoints and exports (and at the end).
-        resume: continue from ``out_dir/last.pt`` when it exists.
+        resume: continue from ``out_dir/last.pt`` when it exists; ``log.jsonl`` is cut
+            back to its step (a run that starts at step 0 starts a new log).
         device: ``"auto"``, ``"cpu"`` or ``"cuda"``.
         threads: torch CPU threads (0: torch's default).
     """
@@ -214,6 +216,8 @@ def train_prior(
     Raises:
         ImportError: if diffusers is not installed.
         ValueError: bad configs.
+        CheckpointError: ``resume`` and ``out_dir/last.pt`` is not a readable checkpoint
+            of this prior (a :class:`ValueError`).
     """
     from tqdm import tqdm
 
@@ -237,8 +241,9 @@ def train_prior(
     last = out / "last.pt"
     start = 0
     if train_cfg.resume and last.exists():
-        state = torch.load(last, map_location=device, weights_only=True)
-        modules.load_state_dict(state["modules"])
+        keys = ("modules", "prompt_embeds", "ema", "optimizer", "step")
+        state = read_checkpoint(last, device, keys=keys)
+        load_weights(modules, state["modules"], last, "the config's [prior] (resume = true)")
         embeds.data.copy_(state["prompt_embeds"])
         for e, v in zip(ema, state["ema"], strict=True):
             e.copy_(v)
@@ -274,6 +279,7 @@ def train_prior(
             {"step": step, "train": asdict(train_cfg), "data": asdict(data_cfg)},
         )
 
+    truncate_log(out / "log.jsonl", start)  # steps logged after last.pt would repeat
     log = open(out / "log.jsonl", "a")
     bar = tqdm(total=train_cfg.steps, initial=start, desc="train-prior", disable=not progress)
     modules.train()
