@@ -12,7 +12,19 @@ from diffreg_ops.cli import main
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def test_demo_runs_and_reports(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+def test_demo_runs_and_reports(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import diffreg_ops.demo as demo
+
+    drawn = []
+    original = demo.demo_figure
+
+    def spy(*args, **kwargs):  # type: ignore[no-untyped-def]
+        drawn.append(original(*args, **kwargs))
+        return drawn[-1]
+
+    monkeypatch.setattr(demo, "demo_figure", spy)
     png = tmp_path / "demo.png"
     assert main(["demo", "--batch", "1", "--out", str(png)]) == 0
     out = capsys.readouterr().out
@@ -22,8 +34,50 @@ def test_demo_runs_and_reports(tmp_path: Path, capsys: pytest.CaptureFixture[str
         assert name in out
     from PIL import Image
 
-    with Image.open(png) as im:  # image | cloud | cloud under the predicted pose
-        assert im.size == (3 * 160 * 3, 120 * 3)
+    (figure,) = drawn
+    with Image.open(png) as im:  # image | cloud | cloud under the predicted pose, labelled
+        assert im.size[::-1] == figure.image.shape[:2] and im.size[0] == 3 * 160 * 3
+    texts = [t.text for t in figure.texts]
+    # the figure says what the model saw and the pair's RMSE, as the report prints them
+    assert "The model saw RGB-D" in texts[0]
+    rmse = re.search(r"pair 0: RMSE (\d+\.\d) cm", out)
+    assert rmse is not None and texts[1].startswith(f"pair 0: RMSE {rmse.group(1)} cm")
+    assert texts[2:5] == list(demo.PANEL_TITLES)
+
+
+def test_demo_figure_titles_every_panel_and_has_a_legend() -> None:
+    import numpy as np
+
+    from diffreg_ops.demo import PANEL_TITLES, demo_figure
+
+    rng = np.random.default_rng(0)
+    rows = [rng.integers(0, 256, (90, 3 * 400, 3), dtype=np.uint8) for _ in range(2)]
+    fig = demo_figure(rows, ["pair 0: RMSE 3.0 cm", "pair 1: RMSE 25.0 cm"], "input: RGB")
+    texts = {t.text: t.box for t in fig.texts}
+    assert fig.texts[0].text == "input: RGB" and fig.image.shape[1] == 1200
+    # the rows are pasted unchanged; each under its caption and a title over each panel
+    height = fig.image.shape[0]
+    starts = [
+        next(y for y in range(height) if (fig.image[y : y + 90] == row).all()) for row in rows
+    ]
+    above = texts["input: RGB"][3]  # the bottom of what comes before
+    for r, caption in enumerate(("pair 0: RMSE 3.0 cm", "pair 1: RMSE 25.0 cm")):
+        assert above <= texts[caption][1] and texts[caption][3] <= starts[r]
+        titles = [t for t in fig.texts if t.text in PANEL_TITLES][3 * r : 3 * r + 3]
+        assert [t.text for t in titles] == list(PANEL_TITLES)
+        for k, t in enumerate(titles):
+            left, top, right, bottom = t.box
+            assert 400 * k <= left < right <= 400 * (k + 1)  # inside its panel's columns
+            assert texts[caption][3] <= top < bottom <= starts[r]  # between caption and panel
+            assert (fig.image[top:bottom, left:right] < 128).any()  # and drawn there
+        above = starts[r] + 90
+    legend = [t for t in fig.texts if t.text.startswith(("green:", "red:"))]
+    assert len(legend) == 2 and all(t.box[1] >= above for t in legend)
+    assert any("depth" in t.text for t in fig.texts[-3:])
+    with pytest.raises(ValueError, match="captions"):
+        demo_figure(rows, ["one caption"], "input")
+    with pytest.raises(ValueError, match="rows"):
+        demo_figure([], [], "input")
 
 
 def test_demo_returns_the_metrics_it_printed(capsys: pytest.CaptureFixture[str]) -> None:

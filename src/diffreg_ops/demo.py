@@ -6,23 +6,35 @@ checkpoint (:func:`~diffreg_ops.models.load_pretrained`: coarse matching verifie
 image's depth, fine matching, DCT offsets, the verified motion refit on the fine matches
 that agree with it in 3-D, :func:`~diffreg_ops.pnp_ransac` with :func:`~diffreg_ops.bpnp`
 refinement), prints IR / FMR / RR / RRE / RTE and the time, and
-writes a picture like the paper's qualitative figure: the image and the cloud side by side
-with the correspondences the pose was fitted to (the PnP inliers; green within 5 cm under
-the ground truth, red otherwise), and the cloud projected under the predicted pose over the
-image.
+writes a picture like the paper's qualitative figure, one row per pair: the image and the
+cloud side by side with the correspondences the pose was fitted to (the PnP inliers; green
+within 5 cm under the ground truth, red otherwise), and the cloud projected under the
+predicted pose over the image. :func:`demo_figure` labels it for a reader who has not read
+this: a heading that says what the model saw (RGB-D or RGB), a title over every panel, each
+pair's RMSE, and a legend of the colours.
 """
 
 from __future__ import annotations
 
 import time
+from collections.abc import Sequence
 from pathlib import Path
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch
 
 from .camera import project_points, transform_points
 
-__all__ = ["qualitative_figure", "run_demo"]
+__all__ = ["DemoFigure", "FigureText", "demo_figure", "qualitative_figure", "run_demo"]
+
+GREEN = (40, 220, 60)
+RED = (230, 40, 40)
+PANEL_TITLES = (
+    "image",
+    "point cloud, seen from its own frame",
+    "cloud under the predicted pose, over the image",
+)
 
 
 def _project(points: torch.Tensor, K: torch.Tensor, R: torch.Tensor, t: torch.Tensor) -> tuple:
@@ -107,8 +119,138 @@ def qualitative_figure(
     for k in np.argsort(good):  # red first, green on top
         a = ((pix[k, 0] + 0.5) * scale, (pix[k, 1] + 0.5) * scale)
         b = ((cuv[k, 0] + 0.5 + w) * scale, (cuv[k, 1] + 0.5) * scale)
-        draw.line((a, b), fill=(40, 220, 60) if good[k] else (230, 40, 40), width=1)
+        draw.line((a, b), fill=GREEN if good[k] else RED, width=1)
     return np.asarray(fig)
+
+
+class FigureText(NamedTuple):
+    """A text drawn into a :class:`DemoFigure`.
+
+    Attributes:
+        text: what it says.
+        box: ``(left, top, right, bottom)`` pixels of the figure it covers.
+    """
+
+    text: str
+    box: tuple[int, int, int, int]
+
+
+class DemoFigure(NamedTuple):
+    """The labelled demo figure.
+
+    Attributes:
+        image: :math:`(H', W', 3)` uint8 RGB.
+        texts: every text drawn in it, top to bottom: the heading, per row the pair's
+            caption and the three panel titles, then the legend.
+    """
+
+    image: np.ndarray
+    texts: tuple[FigureText, ...]
+
+
+def _font(size: int) -> Any:
+    from PIL import ImageFont
+
+    try:
+        return ImageFont.load_default(size=size)
+    except TypeError:  # Pillow < 10.1: one bitmap size only
+        return ImageFont.load_default()
+
+
+def demo_figure(
+    rows: Sequence[np.ndarray],
+    captions: Sequence[str],
+    heading: str,
+    font_size: int = 16,
+) -> DemoFigure:
+    """Label rows of :func:`qualitative_figure` panels: heading, titles, captions, legend.
+
+    Each row gets a caption band (e.g. the pair's RMSE) and a title over each of its three
+    panels (``PANEL_TITLES``); the figure starts with ``heading`` (e.g. what the model
+    saw) and ends with a legend: what the green and the red lines are, and the depth
+    colours of the cloud.
+
+    Args:
+        rows: :math:`(h, 3 w, 3)` uint8 panel rows of one size.
+        captions: one per row.
+        heading: the figure's first line.
+        font_size: text height in pixels (smaller where a title would not fit its panel).
+
+    Returns:
+        :class:`DemoFigure`: the image, :math:`(H', 3 w, 3)`, and where each text is.
+
+    Raises:
+        ValueError: no rows, rows of different sizes, or a caption count that differs.
+
+    Example:
+        >>> row = np.zeros((60, 240, 3), np.uint8)
+        >>> fig = demo_figure([row, row], ["pair 0", "pair 1"], "model input: RGB-D")
+        >>> fig.image.shape[1], len(fig.texts) > 8
+        (240, True)
+    """
+    from PIL import Image, ImageDraw
+
+    from .data import depth_colormap
+
+    if not rows:
+        raise ValueError("rows: expected at least one panel row, got none")
+    if len(captions) != len(rows):
+        raise ValueError(f"captions: expected {len(rows)} (one per row), got {len(captions)}")
+    shapes = {r.shape for r in rows}
+    if len(shapes) != 1 or rows[0].ndim != 3 or rows[0].shape[2] != 3:
+        raise ValueError(f"rows: expected (h, 3 w, 3) arrays of one shape, got {sorted(shapes)}")
+    h, width = rows[0].shape[:2]
+    panel = width // 3
+    pad = 4
+    font = _font(font_size)
+    probe = ImageDraw.Draw(Image.new("RGB", (1, 1)))
+    while font_size > 8 and max(probe.textlength(t, font=font) for t in PANEL_TITLES) > (
+        panel - 2 * pad
+    ):
+        font_size -= 1
+        font = _font(font_size)
+    line = font_size + 8  # one band of text
+    legend = 3 * line
+    height = line + len(rows) * (2 * line + h) + legend
+    fig = Image.new("RGB", (width, height), (255, 255, 255))
+    draw = ImageDraw.Draw(fig)
+    texts: list[FigureText] = []
+
+    def write(x: int, y: int, text: str) -> int:
+        """Draw ``text`` with its top left at ``(x, y)``; returns its right edge."""
+        draw.text((x, y), text, fill=(0, 0, 0), font=font)
+        left, top, right, bottom = (int(v) for v in draw.textbbox((x, y), text, font=font))
+        texts.append(FigureText(text, (left, top, right, bottom)))
+        return right
+
+    write(pad, pad, heading)
+    y = line
+    for row, caption in zip(rows, captions, strict=True):
+        draw.rectangle((0, y, width - 1, y + line - 1), fill=(228, 228, 228))  # rows apart
+        write(pad, y + pad, caption)
+        for k, title in enumerate(PANEL_TITLES):
+            write(k * panel + pad, y + line + pad, title)
+        fig.paste(Image.fromarray(row), (0, y + 2 * line))
+        y += 2 * line + h
+    # legend: a swatch of each line colour, then the depth colours of the cloud
+    x, yl = pad, y + pad
+    for colour, text in (
+        (GREEN, "a pixel-point match the pose was fitted to (PnP inlier), correct: within 5 cm"),
+        (
+            RED,
+            "such a match off by more than 5 cm under the true pose, or at a pixel with no depth",
+        ),
+    ):
+        mid = yl + font_size // 2 + 1
+        draw.line(((x, mid), (x + 24, mid)), fill=colour, width=3)
+        write(x + 30, yl, ("green: " if colour == GREEN else "red: ") + text)
+        yl += line
+    ramp = depth_colormap(np.linspace(0.0, 1.0, 96), 1.0).astype(np.uint8)
+    right = write(x, yl, "cloud colour: depth, near")
+    strip = np.repeat(ramp[None], font_size, axis=0)
+    fig.paste(Image.fromarray(strip), (right + 6, yl + 2))
+    write(right + 6 + ramp.shape[0] + 6, yl, "far")
+    return DemoFigure(np.asarray(fig), tuple(texts))
 
 
 def run_demo(
@@ -180,34 +322,48 @@ def run_demo(
         "rte_m": float(rte[ok].mean()) if ok.any() else nan,
         "converged": float(reg.converged.double().mean()),
     }
+    seen = "RGB-D: the image and its own depth map" if rgbd else "RGB: the image only"
     if out is not None:
         from PIL import Image
 
         from .camera import backproject_pixels
 
-        cam = transform_points(reg.points_3d[:1], b.R[:1], b.t[:1])
-        target = backproject_pixels(reg.pixels[:1], pix_depth[:1], b.K[0])
-        correct = ((cam - target).norm(dim=-1) < 0.05) & (pix_depth[:1] > 0)
-        used = reg.inliers[0]  # the correspondences the pose was fitted to
-        res["inliers_correct"] = float(correct[0][used].double().mean()) if used.any() else nan
-        fig = qualitative_figure(
-            b.image[0],
-            b.points[0],
-            b.K[0],
-            reg.R[0],
-            reg.t[0],
-            reg.points_3d[0][used],
-            reg.pixels[0][used],
-            correct[0][used],
-        )
+        cam = transform_points(reg.points_3d, b.R, b.t)
+        target = backproject_pixels(reg.pixels, pix_depth, b.K)
+        correct = ((cam - target).norm(dim=-1) < 0.05) & (pix_depth > 0)
+        rows, captions = [], []
+        for i in range(batch):
+            used = reg.inliers[i]  # the correspondences the pose was fitted to
+            share = float(correct[i][used].double().mean()) if used.any() else nan
+            if i == 0:
+                res["inliers_correct"] = share
+            rows.append(
+                qualitative_figure(
+                    b.image[i],
+                    b.points[i],
+                    b.K[i],
+                    reg.R[i],
+                    reg.t[i],
+                    reg.points_3d[i][used],
+                    reg.pixels[i][used],
+                    correct[i][used],
+                )
+            )
+            verdict = "registered" if ok[i] else "not registered"
+            captions.append(
+                f"pair {i}: RMSE {100 * float(rmse[i]):.1f} cm ({verdict}: < 10 cm), "
+                f"RRE {float(rre[i]):.2f} deg, RTE {100 * float(rte[i]):.1f} cm; "
+                f"{int(used.sum())} PnP inliers, {100 * share:.0f} % of them correct"
+            )
+        heading = f"diffreg-ops demo. The model saw {seen}, and the point cloud"
+        figure = demo_figure(rows, captions, heading)
         Path(out).parent.mkdir(parents=True, exist_ok=True)
-        Image.fromarray(fig).save(out)
+        Image.fromarray(figure.image).save(out)
     res["seconds"] = time.perf_counter() - t0
     print(
         f"diffreg_ops demo: {batch} synthetic {height}x{width} image / point cloud pairs "
         f"(held-out scene), {num_points} points per cloud"
     )
-    seen = "RGB-D: the image and its own depth map" if rgbd else "RGB: the image only"
     print(f"  model input: {seen} (and the point cloud)")
     cfg = model.config
     if cfg.coarse_verify > 0:
@@ -234,8 +390,8 @@ def run_demo(
         )
     if out is not None:
         print(
-            f"  figure: {out} (pair 0: the {int(reg.inliers[0].sum())} PnP inliers, "
-            f"{100 * res['inliers_correct']:.0f} % of them within 5 cm: green)"
+            f"  figure: {out} (a row per pair; pair 0: the {int(reg.inliers[0].sum())} PnP "
+            f"inliers, {100 * res['inliers_correct']:.0f} % of them within 5 cm: green)"
         )
     print(f"  time: {res['seconds']:.2f} s (data {t_data:.2f} s, registration {t_reg:.2f} s)")
     return res
