@@ -5,8 +5,9 @@ Per image/cloud pair:
 * **IR** (:func:`inlier_ratio`): fraction of the predicted correspondences (point
   :math:`p`, pixel :math:`(u, v)` with depth :math:`z`) with
   :math:`\|R_{gt} p + t_{gt} - z K^{-1}(u, v, 1)^\top\| < 5` cm. Pixels without a valid
-  depth (:math:`\le 0` or not finite) are excluded from both counts (the reference
-  back-projects them to the camera centre, which counts them as outliers).
+  depth (:math:`\le 0` or not finite) are excluded from both counts (the published
+  ``eval.py`` back-projects them to the camera centre: outliers, unless the point lies
+  within 5 cm of the camera centre).
 * **FMR** (:func:`feature_matching_recall`): fraction of pairs with IR :math:`\ge` 10 %.
 * **PIR** (:func:`patch_inlier_ratio`): fraction of the predicted patch pairs whose
   overlap is :math:`>` 0.3.

@@ -55,7 +55,8 @@ def evaluate(
 
     IR: share of correspondences within 5 cm (ground-truth depth at the pixel); FMR: IR >=
     10 %; RR: RMSE of the cloud under the two poses < 10 cm; RRE / RTE over the registered
-    pairs; PIR: share of matched patch pairs with ground-truth overlap >= 0.3.
+    pairs; PIR: share of matched patch pairs with ground-truth overlap > 0.3 (the smaller of
+    the two sides'; a pair matched twice counts twice).
 
     Args:
         model: the model.
@@ -179,7 +180,8 @@ def evaluate_command(
 
     Raises:
         FileNotFoundError: missing files.
-        ValueError: a bad config.
+        ValueError: a bad config; a :class:`~diffreg_ops.models.train.CheckpointError` for
+            a checkpoint that is not readable (truncated, corrupt, of another kind).
     """
     out = out or sys.stdout
     model_cfg, data_cfg, train_cfg = load_config(config)
