@@ -6,6 +6,7 @@ See :doc:`/models`. ``diffreg-ops train CONFIG`` / ``diffreg-ops eval CONFIG CKP
 """
 
 from .attention import CoarseAttention
+from .coarse_pose import coarse_pnp, patch_centre_pixels
 from .encoders import (
     ImageEncoder,
     ImageFeatures,
@@ -33,6 +34,9 @@ from .matching import (
     patch_pixels,
     pose_prior_logits,
     set_features,
+    subpixel_expectation,
+    subpixel_loss,
+    subpixel_pixels,
 )
 from .model import Encoding, ModelConfig, ModelOutput, ReferenceModel, Registration
 from .prior import StandInDepthPrior, load_diffusers_prior
@@ -71,6 +75,7 @@ __all__ = [
     "VerifiedPairs",
     "build_prior_modules",
     "coarse_match",
+    "coarse_pnp",
     "dual_softmax",
     "evaluate",
     "farthest_point_sampling",
@@ -85,6 +90,7 @@ __all__ = [
     "load_pretrained",
     "load_prior_config",
     "load_trained_prior",
+    "patch_centre_pixels",
     "patch_overlaps",
     "patch_pixels",
     "pose_prior_logits",
@@ -93,6 +99,9 @@ __all__ = [
     "save_checkpoint",
     "save_trained_prior",
     "set_features",
+    "subpixel_expectation",
+    "subpixel_loss",
+    "subpixel_pixels",
     "train",
     "train_prior",
     "verify_patch_pairs",

@@ -54,6 +54,8 @@ INFERENCE_KEYS = (
     "verify_hypotheses",
     "verify_threshold",
     "fine_verify",
+    "coarse_pnp",
+    "subpixel",
     "ransac_threshold",
     "ransac_hypotheses",
     "test_patches",
@@ -114,6 +116,20 @@ class ModelConfig:
             verified motion is refit on the fine matches whose depth-lifted pixels it maps
             within each radius in turn, and BPnP refines from that motion on the matches
             within the last radius (and ``verify_threshold`` pixels); ``()``: off.
+        coarse_pnp: inference: pixels, the inlier threshold of PnP-RANSAC on the coarse
+            matches (:func:`~diffreg_ops.models.coarse_pnp`: the ``verify_candidates``
+            best patch pairs as 2-D / 3-D matches, each image patch's centre pixel to its
+            node); its pose seeds the fine level's PnP-RANSAC (``pose_init``), which then
+            draws no hypotheses and refines with BPnP on the fine matches it reprojects
+            within ``verify_threshold``. Only 2-D / 3-D matches and the library's PnP
+            layers; used when the (3-D) ``coarse_verify`` is off or switched off; 0: off.
+        subpixel: inference: each fine match's pixel is the expectation of its point's
+            softmax over the patch's fine pixels (:func:`~diffreg_ops.models.subpixel_expectation`)
+            instead of the best fine pixel.
+        fine_subpixel: training: weight of the sub-pixel loss
+            (:func:`~diffreg_ops.models.subpixel_loss`: the distance, in fine pixels,
+            between that expectation and the point's true projection, over the visible
+            points of the ground-truth patch pairs that fall in the patch); 0: off.
         hessian: ``"exact"`` or ``"gauss_newton"``, the BPnP backward.
         ransac_threshold: pixels, RANSAC's inlier threshold at inference.
         ransac_hypotheses: RANSAC hypotheses at inference.
@@ -165,6 +181,9 @@ class ModelConfig:
     verify_hypotheses: int = 1024
     verify_threshold: float = 4.0
     fine_verify: tuple[float, ...] = ()
+    coarse_pnp: float = 0.0
+    subpixel: bool = False
+    fine_subpixel: float = 0.0
     hessian: str = "exact"
     ransac_threshold: float = 3.0
     ransac_hypotheses: int = 512
@@ -196,6 +215,10 @@ class ModelConfig:
             raise ValueError(f"coarse_verify: expected >= 0, got {self.coarse_verify!r}")
         if self.coarse_verify > 0 and self.image_input != "rgbd":
             raise ValueError("coarse_verify: needs image_input = 'rgbd' (lifted patch centres)")
+        if not self.coarse_pnp >= 0:
+            raise ValueError(f"coarse_pnp: expected >= 0 pixels, got {self.coarse_pnp!r}")
+        if not self.fine_subpixel >= 0:
+            raise ValueError(f"fine_subpixel: expected >= 0, got {self.fine_subpixel!r}")
         self.fine_verify = tuple(float(r) for r in self.fine_verify)
         if not all(r > 0 for r in self.fine_verify):
             raise ValueError(f"fine_verify: expected positive radii, got {self.fine_verify!r}")

@@ -21,7 +21,7 @@ import torch
 import torch.nn.functional as F
 
 from .._checks import check_shape
-from ..camera import transform_points
+from ..camera import project_points, transform_points
 from ..data.clouds import nearest_pixel_visibility
 from ._geometry import fine_grid, gather, ray_depth
 
@@ -35,6 +35,9 @@ __all__ = [
     "patch_pixels",
     "pose_prior_logits",
     "set_features",
+    "subpixel_expectation",
+    "subpixel_loss",
+    "subpixel_pixels",
 ]
 
 
@@ -380,3 +383,129 @@ def fine_match(
         weight=(coarse_score[..., None] * fine_score).reshape(b, -1),
         patch_pair=pair.reshape(b, -1),
     )
+
+
+def subpixel_expectation(
+    fine_2d: torch.Tensor,
+    fine_3d: torch.Tensor,
+    pixel_sets: torch.Tensor,
+    point_sets: torch.Tensor,
+    grid: torch.Tensor,
+    temperature: float = 0.1,
+    centre: bool = False,
+) -> torch.Tensor:
+    r"""Each point's expected pixel inside its patch pair: a soft-argmax over the fine pixels.
+
+    For point :math:`j` of patch pair :math:`k`, :math:`h_{kji} = \mathrm{softmax}_i(f^{3D}_{kj}
+    \cdot f^{2D}_{ki} / T)` over the pixels :math:`i` of the image patch (features as in
+    :func:`fine_match`), and the expectation :math:`\sum_i h_{kji} g_{ki}` of their pixel
+    coordinates :math:`g`: a continuous pixel (the sub-pixel refinement of LoFTR's and
+    2D3D-MATR's fine levels, over the whole patch here), differentiable in the features.
+
+    Args:
+        fine_2d: :math:`(B, H_f W_f, C)` fine pixel features.
+        fine_3d: :math:`(B, N, C)` point features.
+        pixel_sets: :math:`(B, K, S)` fine-pixel indices of each image patch.
+        point_sets: :math:`(B, K, G)` point indices of each point patch.
+        grid: :math:`(H_f W_f, 2)` pixel coordinates of the fine pixels.
+        temperature: softmax temperature.
+        centre: centre the features on each set's mean (:func:`set_features`).
+
+    Returns:
+        :math:`(B, K, G, 2)` expected pixels ``(u, v)``.
+
+    Raises:
+        ValueError: a non-positive temperature.
+
+    Example:
+        >>> grid = torch.tensor([[0.0, 0.0], [2.0, 0.0]])
+        >>> f2 = torch.tensor([[[1.0, 0.0], [0.0, 1.0]]])
+        >>> f3 = torch.tensor([[[0.0, 1.0]]])
+        >>> uv = subpixel_expectation(f2, f3, torch.tensor([[[0, 1]]]), torch.tensor([[[0]]]),
+        ...                           grid, temperature=0.01)
+        >>> uv.round()
+        tensor([[[[2., 0.]]]])
+    """
+    if temperature <= 0:
+        raise ValueError(f"temperature: expected > 0, got {temperature}")
+    f2 = set_features(fine_2d, pixel_sets, centre)
+    f3 = set_features(fine_3d, point_sets, centre)
+    heat = (f3 @ f2.transpose(-1, -2) / temperature).softmax(dim=-1)  # (B, K, G, S)
+    return heat @ grid[pixel_sets]
+
+
+def subpixel_loss(
+    expected: torch.Tensor,
+    points: torch.Tensor,
+    point_sets: torch.Tensor,
+    pixel_sets: torch.Tensor,
+    point_pixel: torch.Tensor,
+    K: torch.Tensor,
+    R: torch.Tensor,
+    t: torch.Tensor,
+    *,
+    stride: int = 2,
+    valid: torch.Tensor | None = None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Distance, in fine pixels, between the expected pixels and the points' true projections.
+
+    A point counts where it is visible (``point_pixel >= 0``) and its nearest fine pixel is
+    one of its image patch's: only there can the expectation reach the true projection.
+
+    Args:
+        expected: :math:`(B, K, G, 2)` from :func:`subpixel_expectation`.
+        points: :math:`(B, N, 3)` points (cloud frame).
+        point_sets: :math:`(B, K, G)` point indices of each point patch.
+        pixel_sets: :math:`(B, K, S)` fine-pixel indices of each image patch.
+        point_pixel: :math:`(B, N)` fine-pixel index of each visible point, -1 otherwise
+            (:class:`PatchOverlaps`).
+        K: :math:`(B, 3, 3)` intrinsics.
+        R: :math:`(B, 3, 3)` ground-truth rotation.
+        t: :math:`(B, 3)` ground-truth translation.
+        stride: fine stride in pixels (the distance's unit).
+        valid: :math:`(B, K)` bool, the patch pairs that count (default: all).
+
+    Returns:
+        ``(distance, counted)``: :math:`(B, K, G)` distances and the bool mask of the
+        entries that count.
+
+    Example:
+        >>> K = torch.tensor([[[10.0, 0, 2], [0, 10, 2], [0, 0, 1]]])
+        >>> pts = torch.tensor([[[0.0, 0.0, 1.0]]])
+        >>> d, m = subpixel_loss(torch.tensor([[[[3.0, 2.0]]]]), pts, torch.tensor([[[0]]]),
+        ...                      torch.tensor([[[3]]]), torch.tensor([[3]]), K,
+        ...                      torch.eye(3)[None], torch.zeros(1, 3))
+        >>> d, m
+        (tensor([[[0.5000]]]), tensor([[[True]]]))
+    """
+    b, k, g = point_sets.shape
+    flat = point_sets.reshape(b, -1)
+    uv, _ = project_points(gather(points, flat), K, R, t)
+    pix = torch.gather(point_pixel, 1, flat).reshape(b, k, g)
+    inside = (pix[..., None] == pixel_sets[:, :, None, :]).any(-1) & (pix >= 0)
+    if valid is not None:
+        inside = inside & valid[..., None]
+    dist = torch.linalg.vector_norm(expected - uv.reshape(b, k, g, 2), dim=-1) / stride
+    return dist, inside
+
+
+def subpixel_pixels(
+    corr: Correspondences, expected: torch.Tensor, point_sets: torch.Tensor, per_patch: int
+) -> torch.Tensor:
+    """The expected pixel of each correspondence's point: :math:`(B, M, 2)`.
+
+    Args:
+        corr: the correspondences of :func:`fine_match` (``per_patch`` per patch pair).
+        expected: :math:`(B, K, G, 2)` from :func:`subpixel_expectation` on the same pairs.
+        point_sets: :math:`(B, K, G)` point indices of each point patch.
+        per_patch: correspondences per patch pair.
+
+    Returns:
+        :math:`(B, M, 2)` pixels ``(u, v)``.
+    """
+    b = point_sets.shape[0]
+    sets = point_sets.repeat_interleave(per_patch, dim=1)  # (B, M, G)
+    slot = (sets == corr.point_idx[..., None]).to(torch.uint8).argmax(dim=-1)  # first match
+    flat = expected.flatten(1, 2)  # (B, K G, 2)
+    idx = corr.patch_pair * point_sets.shape[-1] + slot
+    return torch.gather(flat, 1, idx[..., None].expand(b, -1, 2))

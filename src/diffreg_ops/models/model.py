@@ -33,6 +33,7 @@ from ..ransac import pnp_ransac
 from ..render import render_depth
 from ._geometry import fine_grid, gather, image_rays, ray_depth
 from .attention import CoarseAttention
+from .coarse_pose import coarse_pnp
 from .config import ModelConfig
 from .encoders import ImageEncoder, PointEncoder
 from .geometric import lift_patches, lift_pixels
@@ -45,6 +46,9 @@ from .matching import (
     patch_pixels,
     pose_prior_logits,
     set_features,
+    subpixel_expectation,
+    subpixel_loss,
+    subpixel_pixels,
 )
 from .prior import StandInDepthPrior
 from .verification import refit_rigid, verify_patch_pairs
@@ -62,6 +66,8 @@ class ModelOutput(NamedTuple):
         offset: offset loss.
         csd: CSD surrogate divided by the batch size (0 when ``gamma = 0``).
         pose_converged: fraction of samples whose training BPnP converged.
+        subpixel: sub-pixel loss in fine pixels
+            (:func:`~diffreg_ops.models.subpixel_loss`; 0 when ``fine_subpixel = 0``).
     """
 
     loss: torch.Tensor
@@ -70,6 +76,7 @@ class ModelOutput(NamedTuple):
     offset: torch.Tensor
     csd: torch.Tensor
     pose_converged: torch.Tensor
+    subpixel: torch.Tensor
 
 
 class Registration(NamedTuple):
@@ -414,8 +421,32 @@ class ReferenceModel(nn.Module):
             reduction="none",
         ).reshape(b, kp)
         fine = _per_sample_mean(fine, pair_valid)
-        corr_valid = pair_valid.repeat_interleave(cfg.per_patch, dim=1)
         zero = image.new_zeros(())
+        subpixel = zero
+        if cfg.fine_subpixel > 0:
+            expected = subpixel_expectation(
+                e.fine_2d,
+                e.fine_3d,
+                pixel_sets,
+                point_sets,
+                e.grid,
+                cfg.temperature,
+                cfg.centre_features,
+            )
+            dist, counted = subpixel_loss(
+                expected,
+                points,
+                point_sets,
+                pixel_sets,
+                gt.point_pixel,
+                K,
+                R_gt,
+                t_gt,
+                stride=ImageEncoder.stride,
+                valid=pair_valid,
+            )
+            subpixel = _per_sample_mean(dist.flatten(1), counted.flatten(1))
+        corr_valid = pair_valid.repeat_interleave(cfg.per_patch, dim=1)
         if cfg.use_dct:
             x, offsets = self._offsets(e, corr, points, K, corr_valid)
             pix_depth = torch.gather(fine_depth, 1, corr.pixel_idx)
@@ -437,8 +468,13 @@ class ReferenceModel(nn.Module):
         csd, converged = zero, image.new_ones(())
         if cfg.gamma > 0:
             csd, converged = self._csd_term(image, points, K, depth, x, corr, corr_valid, generator)
-        loss = cfg.alpha * (coarse + fine) + cfg.beta * offset + cfg.gamma * csd
-        return ModelOutput(loss, coarse, fine, offset, csd, converged)
+        loss = (
+            cfg.alpha * (coarse + fine)
+            + cfg.beta * offset
+            + cfg.gamma * csd
+            + cfg.fine_subpixel * subpixel
+        )
+        return ModelOutput(loss, coarse, fine, offset, csd, converged, subpixel)
 
     def _csd_term(
         self,
@@ -574,7 +610,18 @@ class ReferenceModel(nn.Module):
         else:
             patch_idx, node_idx = patch_pairs
             score = torch.gather(scores, 1, patch_idx * nc + node_idx)
-        corr, _, _ = self._correspondences(e, patch_idx, node_idx, score)
+        corr, pixel_sets, point_sets = self._correspondences(e, patch_idx, node_idx, score)
+        if cfg.subpixel:
+            expected = subpixel_expectation(
+                e.fine_2d,
+                e.fine_3d,
+                pixel_sets,
+                point_sets,
+                e.grid,
+                cfg.temperature,
+                cfg.centre_features,
+            )
+            corr = corr._replace(pixels=subpixel_pixels(corr, expected, point_sets, cfg.per_patch))
         x, offsets = self._offsets(e, corr, points, K)
         if cfg.use_dct if use_dct is None else use_dct:
             x = x + offsets
@@ -583,6 +630,21 @@ class ReferenceModel(nn.Module):
         # within verify_threshold (and, with fine_verify, that agree with it in 3-D);
         # otherwise PnP-RANSAC draws its own hypotheses
         pose_init, mask = None, None
+        seeded = verified is not None
+        if verified is None and patch_pairs is None and cfg.coarse_pnp > 0:
+            # the 2-D counterpart of the verification: PnP-RANSAC on the coarse matches
+            seed = coarse_pnp(
+                scores.reshape(sim.shape),
+                e.nodes,
+                K.expand(b, 3, 3) if K.dim() == 2 else K,
+                image.shape[-1],
+                ImageEncoder.patch,
+                candidates=min(cfg.verify_candidates, scores.shape[1]),
+                threshold=cfg.coarse_pnp,
+                num_hypotheses=cfg.ransac_hypotheses,
+                generator=generator,
+            )
+            pose_init, seeded = (seed.R, seed.t), True
         if verified is not None:
             pose_init = (verified.R, verified.t)
             if cfg.fine_verify:
@@ -598,7 +660,7 @@ class ReferenceModel(nn.Module):
             x,
             pixels,
             K,
-            threshold=cfg.ransac_threshold if verified is None else cfg.verify_threshold,
+            threshold=cfg.verify_threshold if seeded else cfg.ransac_threshold,
             num_hypotheses=cfg.ransac_hypotheses,
             hessian=cfg.hessian,
             generator=generator,
