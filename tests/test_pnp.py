@@ -214,18 +214,34 @@ def test_backward_from_the_solver_rows_equals_the_recomputed_one() -> None:
     g = torch.Generator().manual_seed(8)
     upstream = backward.Upstream(*(torch.randn(a.shape, generator=g, dtype=F64) for a in sol[:4]))
     needs = backward.Needs()
-    reused = backward.pose_vjp(xh, uvh, Kb, None, sol, upstream, needs, "exact")
+    reused = backward.pose_vjp(x.mT, uv.mT, Kb, None, sol, upstream, needs, "exact")
     recomputed = backward.pose_vjp(
-        xh, uvh, Kb, None, sol._replace(rows=None), upstream, needs, "exact"
+        x.mT, uv.mT, Kb, None, sol._replace(rows=None), upstream, needs, "exact"
+    )
+    # the differentiable path (double backward, torch.func, compile): the same closed forms
+    pure = backward.pose_vjp_pure(
+        x, uv, Kb, None, sol.R, sol.t, sol.rvec, sol.converged, upstream, needs, "exact"
     )
     assert reused[3] is None and recomputed[3] is None  # unit weights: no weight gradient
-    for a, b in zip(reused[:3], recomputed[:3], strict=True):
-        assert a is not None and b is not None
+    for a, b, c in zip(reused[:3], recomputed[:3], pure[:3], strict=True):
+        assert a is not None and b is not None and c is not None
         torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-12)
+        torch.testing.assert_close(c, b, rtol=1e-9, atol=1e-12)
+    # and with weights and the Gauss-Newton Hessian
+    w = 0.5 + torch.rand(4, 30, dtype=F64, generator=g)
+    sol = solver.solve(xh, uvh, Kb, w, None, 50, 4)
+    for hess in ("exact", "gauss_newton"):
+        fast = backward.pose_vjp(x.mT, uv.mT, Kb, w, sol, upstream, needs, hess)
+        pure = backward.pose_vjp_pure(
+            x, uv, Kb, w, sol.R, sol.t, sol.rvec, sol.converged, upstream, needs, hess
+        )
+        for a, c in zip(fast, pure, strict=True):
+            assert a is not None and c is not None
+            torch.testing.assert_close(c, a, rtol=1e-9, atol=1e-12)
 
 
 def test_one_camera_and_per_sample_cameras_agree() -> None:
-    # a (3, 3) K takes the cached map of one camera, a (B, 3, 3) K one map per sample
+    # a (3, 3) K takes the map of one camera, a (B, 3, 3) K one map per sample
     x, uv, K, _, _ = make_problem(B=3, N=40, noise=1.0, seed=11)
     K = K.clone()
     K[0, 1] = 0.7  # with skew
@@ -233,8 +249,8 @@ def test_one_camera_and_per_sample_cameras_agree() -> None:
     per_sample = dro.bpnp(x, uv, K.expand(3, 3, 3).contiguous())
     torch.testing.assert_close(one.R, per_sample.R, rtol=0, atol=1e-12)
     torch.testing.assert_close(one.cost, per_sample.cost, rtol=1e-12, atol=0)
-    cached = solver.shared_moment_map(K[0, 0].item(), K[1, 1].item(), 0.7, F64, K.device)
-    torch.testing.assert_close(cached, solver.moment_map(K[None])[0], rtol=0, atol=0)
+    shared = solver.shared_moment_map(K.expand(3, 3, 3))
+    torch.testing.assert_close(shared, solver.moment_map(K[None])[0], rtol=0, atol=0)
 
 
 def test_zero_weight_point_behind_the_camera_gets_zero_weight_gradient() -> None:
@@ -575,19 +591,6 @@ def test_gradient_descent_through_the_layer_recovers_the_points() -> None:
     final = float(loss.detach())
     assert final < 0.05 * first
     assert math.isfinite(final)
-
-
-def test_no_double_backward() -> None:
-    # the backward is once_differentiable: a gradient taken with create_graph=True has no
-    # graph back to the points, and differentiating it raises
-    x, uv, K, _, _ = make_problem(B=1, N=8, noise=1.0, seed=1)
-    xr = x.clone().requires_grad_()
-    (g,) = torch.autograd.grad(dro.bpnp(xr, uv, K).t.sum(), xr, create_graph=True)
-    assert not g.requires_grad
-    probe = torch.ones(1, 3, dtype=F64, requires_grad=True)
-    (g,) = torch.autograd.grad((dro.bpnp(xr, uv, K).t * probe).sum(), xr, create_graph=True)
-    with pytest.raises(RuntimeError, match="once_differentiable"):
-        g.sum().backward()
 
 
 def test_device_matches_cpu(device: torch.device) -> None:

@@ -8,19 +8,24 @@ batched 6x6 solve (:func:`pose_vjp`) and one closed-form vector-Jacobian product
 stationarity condition (:func:`stationarity_vjp`), linear in N in time and memory. The
 cost's gradient is the envelope theorem's: its pose term vanishes at a stationary point.
 
-The backward is written in closed form inside inference mode, for speed, so it is not
-itself differentiable: :class:`BPnPFunction` is ``once_differentiable`` (no double
-backward).
+The first-order backward of an eager call is written in closed form inside inference
+mode, for speed (:func:`pose_vjp`). Where the backward must itself be differentiable
+(``create_graph=True``), or runs under ``torch.func`` or ``torch.compile``, the same closed
+forms run in out-of-place ops on the inputs and on the saved solution
+(:func:`pose_vjp_pure`): differentiating them, autograd reaches the inputs through the pose
+by calling :class:`BPnPFunction`'s backward again, which gives the second-order terms of
+the implicit function theorem (double backward).
 """
 
 from __future__ import annotations
 
+import warnings
 from typing import Any, NamedTuple
 
 import torch
-from torch.autograd.function import once_differentiable
 
-from ._pnp_solver import HAT, VEE, Solution, solve
+from ._pnp_init import traced
+from ._pnp_solver import HAT, VEE, Solution, homogeneous, solve
 
 __all__ = [
     "BPnPFunction",
@@ -30,8 +35,12 @@ __all__ = [
     "exact_hessian",
     "geometry",
     "geometry_at",
+    "geometry_pure",
+    "pose_jvp_pure",
     "pose_vjp",
+    "pose_vjp_pure",
     "stationarity_vjp",
+    "stationarity_vjp_pure",
 ]
 
 # ------------------------------------------------------------------ residuals and derivatives
@@ -384,8 +393,8 @@ class Upstream(NamedTuple):
 
 
 def pose_vjp(
-    xh: torch.Tensor,
-    uvh: torch.Tensor,
+    x: torch.Tensor,
+    uv: torch.Tensor,
     K: torch.Tensor,
     w: torch.Tensor | None,
     sol: Solution,
@@ -396,8 +405,8 @@ def pose_vjp(
     """The gradients of the solution ``sol`` wrt the points, pixels, K and the weights.
 
     Args:
-        xh: :math:`(B, 4, N)` the homogeneous points the solver ran on.
-        uvh: :math:`(B, 3, N)` the homogeneous pixels.
+        x: :math:`(B, 3, N)` the points the solver ran on, points last (a view).
+        uv: :math:`(B, 2, N)` the pixels.
         K: :math:`(B, 3, 3)` intrinsics.
         w: :math:`(B, N)` weights, or None for unit weights.
         sol: the solver's :class:`~diffreg_ops._pnp_solver.Solution`; where ``sol.rows`` is
@@ -411,14 +420,13 @@ def pose_vjp(
         :math:`(B, 3, 3)` and the weights :math:`(B, N)` (None where not needed), made
         outside inference mode.
     """
-    x, uv = xh[:, :3], uvh[:, :2]
     R, t, rvec, converged = sol.R, sol.t, sol.rvec, sol.converged
     grad_R, grad_t, grad_rvec, grad_cost = upstream
     # (inference mode: faster dispatch of the ~150 small ops; the gradients wrt the
     # points are written to tensors made outside it, those wrt K and w cloned out)
     B, _, N = x.shape
     out = (x.new_empty(B, N, 3), x.new_empty(B, N, 2))
-    with torch.inference_mode():
+    with torch.inference_mode():  # (only ever eager: see BPnPFunction.backward)
         if sol.rows is None:
             geo = geometry(x, uv, K, R, t)
         else:  # the solver's rows at the solution: (x_n, y_n, 1, 1/|Z|) first, r last
@@ -453,51 +461,366 @@ def pose_vjp(
     return tuple(g if g is None or not g.is_inference() else g.clone() for g in grads)
 
 
-class BPnPFunction(torch.autograd.Function):
-    """(x, uv, K, w, pose_init, xh, uvh, ...) -> (R, t, rvec, cost, converged).
+# ------------------------------------------------------------------ the differentiable path
+#
+# The same closed forms as above, in out-of-place ops on the inputs themselves and on the
+# solution (the saved outputs of BPnPFunction), so that autograd can differentiate the
+# backward: its dependence on the inputs through the pose is routed through the Function
+# again, which gives the second-order terms of the implicit function theorem. torch.func
+# transforms and torch.compile run this path too (no out=, no in-place, no inference mode).
 
-    ``x`` (B, N, 3) and ``uv`` (B, N, 2) are the differentiable inputs, ``xh`` (B, 4, N) and
-    ``uvh`` (B, 3, N) their detached homogeneous points-last copies ``(x, 1)``, ``(u, v, 1)``
-    that the solver works on. ``w`` None means unit weights; ``pose_init`` None: the
-    closed-form initialisation. (The ``forward(ctx, ...)`` form: with ``setup_context``
-    every call costs ~45 us more.)
+
+def geometry_pure(
+    x: torch.Tensor, uv_obs: torch.Tensor, K: torch.Tensor, R: torch.Tensor, t: torch.Tensor
+) -> Geometry:
+    """:func:`geometry` in out-of-place ops, with the second-order rows (``right``) filled.
+
+    Args:
+        x: :math:`(B, 3, N)` world points, points last.
+        uv_obs: :math:`(B, 2, N)` observed pixels.
+        K: :math:`(B, 3, 3)` intrinsics.
+        R: :math:`(B, 3, 3)` rotations.
+        t: :math:`(B, 3)` translations.
+
+    Returns:
+        The geometry, ``front`` set.
+    """
+    X = R @ x + t[:, :, None]
+    Z = X[:, 2:]
+    iz_col = Z.abs().clamp_min(1e-12).reciprocal()  # (stand-in depth |Z|, as geometry())
+    n_xy = X[:, :2] * iz_col
+    left = torch.cat([n_xy, torch.ones_like(iz_col), iz_col], 1)
+    xn, yn = n_xy.unbind(1)
+    K2 = K[:, :2, :2].triu()
+    r = K2 @ n_xy + K[:, :2, 2:] - uv_obs
+    p_xy = K2.mT @ r
+    p0, p1 = p_xy.unbind(1)
+    p2 = -(xn * p0 + yn * p1)
+    p = torch.stack([p0, p1, p2], 1)
+    cross_rows = (yn * p2 - p1, p0 - xn * p2, xn * p1 - yn * p0)  # n x p
+    pz = p * iz_col
+    right = torch.cat([torch.stack(cross_rows, 1), pz, p], 1)
+    return Geometry(
+        iz_col[:, 0], iz_col, left[:, :3], n_xy, xn, yn, r, p, (p0, p1, p2), left, right,
+        cross_rows, pz, K2, front=Z[:, 0] > 0,
+    )  # fmt: skip
+
+
+def _hessian_pure(
+    K: torch.Tensor, w: torch.Tensor | None, g: Geometry, exact: bool
+) -> torch.Tensor:
+    """The Gauss-Newton Hessian, plus the second-order terms where ``exact``, (B, 6, 6)."""
+    Ju, Jv = _jacobian(K, g)
+    w2 = 2.0 if w is None else (2.0 * w)[:, None, :]
+    H = (Ju * w2) @ Ju.mT + (Jv * w2) @ Jv.mT
+    if not exact:
+        return H
+    left = g.left if w is None else g.left * w[:, None]
+    T = left @ g.right.mT  # (B, 4, 9), see _second_order_terms
+    return H + (T.flatten(1) @ _SECOND_ORDER_MAP.to(T)).view(-1, 6, 6)
+
+
+def stationarity_vjp_pure(
+    g: Geometry,
+    K: torch.Tensor,
+    w: torch.Tensor | None,
+    R: torch.Tensor,
+    v: torch.Tensor,
+    needs: Needs = _EVERY,
+    cost_grad: torch.Tensor | None = None,
+) -> tuple[torch.Tensor | None, torch.Tensor | None, torch.Tensor | None, torch.Tensor | None]:
+    """:func:`stationarity_vjp` in out-of-place ops (same arguments and results, no ``out``);
+    its docstring has the formulas."""
+    B = v.shape[0]
+    p = g.p
+    Awt = (v @ _HAT_T.to(v)).view(B, 3, 4)  # [hat(v_w) | v_t]
+    b = Awt @ g.left
+    bxy, bz = b[:, :2], b[:, 2:]
+    d = bxy - g.n_xy * bz
+    q = g.K2 @ d
+    w2: torch.Tensor | float = 2.0 if w is None else (2.0 * w)[:, None]
+    gc = None if cost_grad is None else cost_grad[:, None, None]
+    grad_x = grad_uv = gK = grad_w = None
+    if needs.weights and w is not None:
+        qw = q if gc is None else q + 0.5 * gc * g.r
+        grad_w = 2.0 * (g.r * qw).sum(1)
+        if g.front is not None:
+            grad_w = grad_w * g.front
+    if needs.points_2d:
+        qu = q if gc is None else q + gc * g.r
+        grad_uv = -(w2 * qu).mT
+    if needs.points_3d:
+        G = Awt[:, :, :3] @ p + p * bz
+        if gc is not None:
+            G = G - gc * p
+        u = (g.K2.mT @ g.K2) @ d
+        Gz = G[:, 2:] + torch.linalg.vecdot(g.n_xy, u, dim=1)[:, None]
+        Gz = Gz + torch.linalg.vecdot(p, b, dim=1)[:, None]
+        G = torch.cat([G[:, :2] - u, Gz], 1) * (-w2 * g.iz_col)
+        grad_x = G.mT @ R
+    if needs.K:
+        P = (torch.cat([q, g.r], 1) * w2) @ torch.cat([g.n, d], 1).mT  # (B, 4, 5)
+        row0 = [P[:, 0, 0] + P[:, 2, 3], P[:, 0, 1] + P[:, 2, 4], P[:, 0, 2]]
+        row1 = [P[:, 1, 1] + P[:, 3, 4], P[:, 1, 2]]
+        if gc is not None:
+            gc1 = gc[:, 0, 0]
+            row0 = [a + gc1 * P[:, 2, k] for k, a in enumerate(row0)]
+            row1 = [a + gc1 * P[:, 3, k + 1] for k, a in enumerate(row1)]
+        zero = torch.zeros_like(row1[0])
+        gK = torch.stack([*row0, zero, *row1, zero, zero, zero], -1).view(B, 3, 3)
+    return grad_x, grad_uv, gK, grad_w
+
+
+def pose_vjp_pure(
+    x: torch.Tensor,
+    uv: torch.Tensor,
+    K: torch.Tensor,
+    w: torch.Tensor | None,
+    R: torch.Tensor,
+    t: torch.Tensor,
+    rvec: torch.Tensor,
+    converged: torch.Tensor,
+    upstream: Upstream,
+    needs: Needs,
+    hessian: str,
+) -> tuple[torch.Tensor | None, ...]:
+    """:func:`pose_vjp` in differentiable ops, from the inputs and the solution itself.
+
+    Args:
+        x: :math:`(B, N, 3)` world points (the Function's input).
+        uv: :math:`(B, N, 2)` pixels.
+        K: :math:`(B, 3, 3)` intrinsics.
+        w: :math:`(B, N)` weights, or None for unit weights.
+        R: :math:`(B, 3, 3)` the solution (the Function's saved output, so that
+            differentiating this backward reaches the inputs through the pose too).
+        t: :math:`(B, 3)` the same.
+        rvec: :math:`(B, 3)` the same.
+        converged: :math:`(B,)` bool.
+        upstream: the outputs' upstream gradients.
+        needs: the gradients to compute.
+        hessian: ``"exact"`` or ``"gauss_newton"``.
+
+    Returns:
+        The gradients wrt the points, the pixels, K and the weights (None where not
+        needed), with a graph where grad mode is on (``create_graph=True``).
+    """
+    grad_R, grad_t, grad_rvec, grad_cost = upstream
+    geo = geometry_pure(x.mT, uv.mT, K, R, t)
+    if grad_R is None and grad_t is None and grad_rvec is None:
+        v = torch.zeros_like(t).repeat(1, 2)
+    else:
+        g_w = torch.zeros_like(t)
+        if grad_R is not None:
+            g_w = (grad_R @ R.mT).flatten(1) @ VEE.to(R)
+        if grad_rvec is not None:
+            g_w = g_w + _log_jacobian_t(rvec, grad_rvec)
+        if grad_t is None:
+            g_xi = torch.cat([g_w, torch.zeros_like(t)], -1)
+        else:
+            g_xi = torch.cat([g_w + torch.linalg.cross(t, grad_t), grad_t], -1)
+        H = _hessian_pure(K, w, geo, hessian == "exact")
+        # (unconverged samples solve with I: a singular system would put NaN into the
+        # second derivatives, even where the first ones are masked)
+        eye = torch.eye(6, dtype=H.dtype, device=H.device)
+        H = torch.where(converged[:, None, None], H, eye)
+        step, info = torch.linalg.solve_ex(H, g_xi[..., None])
+        v = -torch.where(((info == 0) & converged)[:, None], step[..., 0], 0.0)
+    if grad_cost is not None:
+        grad_cost = torch.where(converged, grad_cost, 0.0)
+    return stationarity_vjp_pure(geo, K, w, R, v, needs, grad_cost)
+
+
+def pose_jvp_pure(
+    x: torch.Tensor,
+    uv: torch.Tensor,
+    K: torch.Tensor,
+    w: torch.Tensor | None,
+    R: torch.Tensor,
+    t: torch.Tensor,
+    rvec: torch.Tensor,
+    converged: torch.Tensor,
+    tangents: tuple[torch.Tensor | None, ...],
+    hessian: str,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Forward mode: the tangents of ``(R, t, rvec, cost)`` for the input tangents.
+
+    The map from the input tangents to ``dg = (d g / d theta) dtheta`` is the transpose of
+    :func:`stationarity_vjp_pure`; its six rows are that VJP at ``v = e_k``, and a seventh
+    row (``v = 0``, unit cost gradient) gives the cost's envelope-theorem tangent. They are
+    evaluated at once (the batch repeated 7 times), then ``dxi = -H^{-1} dg``,
+    ``dR = [dw]_x R``, ``dt = dw x t + dt``, ``drvec = J_l^{-1}(rvec) dw``.
+
+    Args:
+        x: :math:`(B, N, 3)` world points; ``uv``, ``K``, ``w``, ``R``, ``t``, ``rvec``,
+            ``converged`` as for :func:`pose_vjp_pure`.
+        uv: :math:`(B, N, 2)` pixels.
+        K: :math:`(B, 3, 3)` intrinsics.
+        w: :math:`(B, N)` weights, or None.
+        R: :math:`(B, 3, 3)` the solution.
+        t: :math:`(B, 3)` the same.
+        rvec: :math:`(B, 3)` the same.
+        converged: :math:`(B,)` bool; the others get zero tangents.
+        tangents: the tangents of ``(x, uv, K, w)``, None where zero.
+        hessian: ``"exact"`` or ``"gauss_newton"``.
+
+    Returns:
+        The tangents of ``R`` :math:`(B, 3, 3)`, ``t`` :math:`(B, 3)`, ``rvec`` :math:`(B, 3)`
+        and ``cost`` :math:`(B,)`.
+    """
+    B = x.shape[0]
+    dx, duv, dK, dw = tangents
+    if w is None:
+        dw = None
+    needs = Needs(dx is not None, duv is not None, dK is not None, dw is not None)
+
+    def rep(a: torch.Tensor | None) -> torch.Tensor | None:
+        return None if a is None else a.repeat(7, *([1] * (a.dim() - 1)))
+
+    xr, uvr, Kr, Rr = rep(x), rep(uv), rep(K), rep(R)
+    assert xr is not None and uvr is not None and Kr is not None and Rr is not None
+    basis = torch.eye(7, 6, dtype=x.dtype, device=x.device)
+    v = basis.repeat_interleave(B, 0)  # row k of the 7 for every sample: e_k, then 0
+    cost_grad = (1.0 - basis.sum(-1)).repeat_interleave(B, 0)
+    geo = geometry_pure(xr.mT, uvr.mT, Kr, Rr, rep(t))  # type: ignore[arg-type]
+    rows = stationarity_vjp_pure(geo, Kr, rep(w), Rr, v, needs, cost_grad)
+    total = x.new_zeros(7, B)
+    for g, d in zip(rows, (dx, duv, dK, dw), strict=True):
+        if g is not None and d is not None:
+            total = total + (g.reshape(7, B, -1) * d.reshape(1, B, -1)).sum(-1)
+    H = _hessian_pure(K, w, geometry_pure(x.mT, uv.mT, K, R, t), hessian == "exact")
+    eye = torch.eye(6, dtype=H.dtype, device=H.device)
+    H = torch.where(converged[:, None, None], H, eye)
+    step, info = torch.linalg.solve_ex(H, total[:6].T[..., None])
+    dxi = -torch.where(((info == 0) & converged)[:, None], step[..., 0], 0.0)
+    d_w, d_t = dxi[:, :3], dxi[:, 3:]
+    dR = (d_w @ HAT.to(d_w)).view(B, 3, 3) @ R
+    dt = torch.linalg.cross(d_w, t) + d_t
+    drvec = _log_jacobian_t(-rvec, d_w)  # (J^T at -phi is J at phi)
+    dcost = torch.where(converged, total[6], 0.0)
+    return dR, dt, drvec, dcost
+
+
+# ------------------------------------------------------------------ the autograd Function
+
+
+def _plain(*tensors: torch.Tensor | None) -> bool:
+    """No functorch wrapper among ``tensors`` (the fast backward's out= and inference mode
+    need plain tensors)."""
+    wrapped = torch._C._functorch.is_functorch_wrapped_tensor
+    return not any(a is not None and wrapped(a) for a in tensors)
+
+
+class BPnPFunction(torch.autograd.Function):
+    """(x, uv, K, w, R0, t0, ...) -> (R, t, rvec, cost, converged, hess_gn, rows).
+
+    ``x`` (B, N, 3), ``uv`` (B, N, 2), ``K`` (B, 3, 3) (an expanded view where one K is
+    shared) and ``w`` (B, N) (None: unit weights) are the differentiable float64 inputs of
+    valid samples; ``R0`` (B, 3, 3), ``t0`` (B, 3) the starting pose, or None for the
+    closed-form initialisation. The last two outputs are the solver's Gauss-Newton Hessian
+    and its rows at the solution (``(B, 0, N)`` where they are not at the solution), saved
+    for the fast backward; they are not differentiable.
+
+    Backward: in eager first-order calls, the closed form of :func:`pose_vjp` (out= ops in
+    inference mode, starting from the solver's rows); with ``create_graph=True``, under
+    ``torch.func`` transforms or ``torch.compile``, :func:`pose_vjp_pure`, which autograd
+    differentiates again (double backward). ``vmap`` folds the mapped dimension into the
+    batch (samples are independent); ``jvp`` is the implicit function theorem forward.
     """
 
     @staticmethod
     def forward(
-        ctx: Any,
         x: torch.Tensor,
         uv: torch.Tensor,
         K: torch.Tensor,
         w: torch.Tensor | None,
-        pose_init: tuple[torch.Tensor, torch.Tensor] | None,
-        xh: torch.Tensor,
-        uvh: torch.Tensor,
+        R0: torch.Tensor | None,
+        t0: torch.Tensor | None,
         max_iters: int,
         polish_iters: int,
         hessian: str,
+        warn: bool,
     ) -> tuple[torch.Tensor, ...]:
-        sol = solve(xh, uvh, K, w, pose_init, max_iters, polish_iters)
-        rows = xh.new_empty(0) if sol.rows is None else sol.rows
-        ctx.hessian = hessian
-        ctx.mark_non_differentiable(sol.converged)
-        ctx.set_materialize_grads(False)
-        ctx.save_for_backward(xh, uvh, K, w, *sol[:6], rows)
-        return sol.R, sol.t, sol.rvec, sol.cost, sol.converged
+        with torch.no_grad():
+            # points-last layout (B, k, N) for the solver, homogeneous (its transforms and
+            # projections are then plain matrix products)
+            xh, uvh = homogeneous(x.detach().mT), homogeneous(uv.detach().mT)
+        init = None if R0 is None or t0 is None else (R0, t0)
+        sol = solve(xh, uvh, K.detach(), None if w is None else w.detach(), init, max_iters,
+                    polish_iters)  # fmt: skip
+        rows = xh.new_empty(xh.shape[0], 0, xh.shape[2]) if sol.rows is None else sol.rows
+        if warn and sol.exhausted and not traced():
+            _warn_unconverged(sol.converged, max_iters)
+        return sol.R, sol.t, sol.rvec, sol.cost, sol.converged, sol.hess_gn, rows
 
     @staticmethod
-    @once_differentiable
+    def setup_context(ctx: Any, inputs: tuple, output: tuple) -> None:
+        x, uv, K, w, _, _, _, _, hessian, _ = inputs
+        R, t, rvec, cost, converged, hess_gn, rows = output
+        ctx.hessian = hessian
+        ctx.mark_non_differentiable(converged, hess_gn, rows)
+        ctx.set_materialize_grads(False)
+        ctx.save_for_backward(x, uv, K, w, R, t, rvec, cost, converged, hess_gn, rows)
+        ctx.save_for_forward(x, uv, K, w, R, t, rvec, converged)
+
+    @staticmethod
     def backward(
         ctx: Any,
         grad_R: torch.Tensor | None,
         grad_t: torch.Tensor | None,
         grad_rvec: torch.Tensor | None,
         grad_cost: torch.Tensor | None,
-        _grad_conv: Any,
+        *_: Any,
     ) -> tuple:
-        xh, uvh, K, w, R, t, rvec, cost, converged, hess_gn, rows = ctx.saved_tensors
-        sol = Solution(R, t, rvec, cost, converged, hess_gn, None if rows.numel() == 0 else rows)
+        x, uv, K, w, R, t, rvec, cost, converged, hess_gn, rows = ctx.saved_tensors
         needs = Needs(*(bool(n) for n in ctx.needs_input_grad[:4]))
         upstream = Upstream(grad_R, grad_t, grad_rvec, grad_cost)
-        grads = pose_vjp(xh, uvh, K, w, sol, upstream, needs, ctx.hessian)
+        if (
+            torch.is_grad_enabled()
+            or torch.compiler.is_compiling()
+            or not _plain(x, uv, K, w, R, grad_R, grad_t, grad_rvec, grad_cost)
+        ):
+            grads = pose_vjp_pure(x, uv, K, w, R, t, rvec, converged, upstream, needs, ctx.hessian)
+        else:
+            sol = Solution(R, t, rvec, cost, converged, hess_gn, rows if rows.shape[1] else None)
+            grads = pose_vjp(x.mT, uv.mT, K, w, sol, upstream, needs, ctx.hessian)
         return (*grads, None, None, None, None, None, None)
+
+    @staticmethod
+    def vmap(info: Any, in_dims: tuple, *args: Any) -> tuple[tuple, tuple]:
+        V = info.batch_size
+
+        def fold(a: Any, dim: int | None) -> Any:
+            if not isinstance(a, torch.Tensor):
+                return a
+            a = a.expand(V, *a.shape) if dim is None else a.movedim(dim, 0)
+            return a.reshape(V * a.shape[1], *a.shape[2:])
+
+        out = BPnPFunction.apply(*(fold(a, d) for a, d in zip(args, in_dims, strict=True)))
+        return tuple(o.reshape(V, o.shape[0] // V, *o.shape[1:]) for o in out), (0,) * len(out)
+
+    @staticmethod
+    def jvp(
+        ctx: Any,
+        dx: torch.Tensor | None,
+        duv: torch.Tensor | None,
+        dK: torch.Tensor | None,
+        dw: torch.Tensor | None,
+        *_: Any,
+    ) -> tuple:
+        x, uv, K, w, R, t, rvec, converged = ctx.saved_tensors
+        tangents = pose_jvp_pure(x, uv, K, w, R, t, rvec, converged, (dx, duv, dK, dw), ctx.hessian)
+        return (*tangents, None, None, None)
+
+
+def _warn_unconverged(converged: torch.Tensor, max_iters: int) -> None:
+    """Warn that samples ran out of iterations and will get a zero gradient (the solver's
+    loop knows that it ran out without a sync; counting them costs one, only then)."""
+    n = int((~converged).sum())
+    if n:
+        warnings.warn(
+            f"bpnp: {n} of {converged.numel()} samples did not converge within "
+            f"max_iters={max_iters} Levenberg-Marquardt iterations, so they get a zero "
+            "gradient (converged=False); from a far initial pose, raise max_iters (hundreds)",
+            UserWarning,
+            stacklevel=2,
+        )

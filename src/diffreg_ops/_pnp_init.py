@@ -19,7 +19,24 @@ from __future__ import annotations
 
 import torch
 
-__all__ = ["horn_rotation", "initial_pose", "is_finite", "nearest_rotation", "reprojection_cost"]
+__all__ = [
+    "horn_rotation",
+    "initial_pose",
+    "is_finite",
+    "nearest_rotation",
+    "reprojection_cost",
+    "traced",
+]
+
+
+def traced() -> bool:
+    """Whether the PnP code runs under ``torch.compile`` or a ``torch.func`` transform.
+
+    There it avoids every host synchronisation that only picks a faster path (it takes the
+    path that is valid for every sample instead), and the solver runs under ``no_grad``:
+    inductor cannot trace inference tensors ("Cannot set version_counter for inference
+    tensor"). Eager calls keep ``inference_mode`` (cheaper dispatch of the small ops)."""
+    return torch.compiler.is_compiling() or torch._C._are_functorch_transforms_active()
 
 
 def is_finite(a: torch.Tensor) -> torch.Tensor:
@@ -150,11 +167,14 @@ def _moments(
     """``sum_i w_i y_i y_i^T`` for ``y = (X, m_x X, m_y X)``: (B, 3k, 3k), one bmm. ``Y``
     (B, 3k, N): a buffer whose first k rows already are ``X``."""
     B, k, N = X.shape
-    if Y is None:
-        Y = X.new_empty(B, 3 * k, N)
-        Y[:, :k] = X
-    torch.mul(X, m[:, :1], out=Y[:, k : 2 * k])
-    torch.mul(X, m[:, 1:], out=Y[:, 2 * k :])
+    if traced():  # (dynamo does not trace out= into views: out of place)
+        Y = torch.cat([X, X * m[:, :1], X * m[:, 1:]], 1)
+    else:
+        if Y is None:
+            Y = X.new_empty(B, 3 * k, N)
+            Y[:, :k] = X
+        torch.mul(X, m[:, :1], out=Y[:, k : 2 * k])
+        torch.mul(X, m[:, 1:], out=Y[:, 2 * k :])
     Yw = Y if w is None else Y * w[:, None, :]
     return Yw @ Y.transpose(1, 2)
 
@@ -204,10 +224,14 @@ def _dlt(
     c, _ = _weighted_centre(x, w)
     # moments of the centred points X = (x - c, 1)
     B, _, N = x.shape
-    Y = x.new_empty(B, 12, N) if scratch is None else scratch
-    torch.sub(x, c[:, :, None], out=Y[:, :3])
-    Y[:, 3] = 1.0
-    G = _moments(Y[:, :4], m, w, Y)
+    if traced():  # (out of place, see _moments)
+        xc = x - c[:, :, None]
+        G = _moments(torch.cat([xc, torch.ones_like(xc[:, :1])], 1), m, w)
+    else:
+        Y = x.new_empty(B, 12, N) if scratch is None else scratch
+        torch.sub(x, c[:, :, None], out=Y[:, :3])
+        Y[:, 3] = 1.0
+        G = _moments(Y[:, :4], m, w, Y)
     # Jacobi scaling A' = D A D, D = diag(A)^(-1/2), for the conditioning (with the centring
     # this is what Hartley's normalisation does, for any scene scale): P = D P'
     A = _dlt_matrix(G, 4)
@@ -222,7 +246,9 @@ def _dlt(
         sol, info = torch.linalg.solve_ex(A[:, :11, :11], -A[:, :11, 11:])
         P = torch.cat([sol[..., 0], torch.ones_like(sol[:, :1, 0])], -1)
         ok = (info == 0) & is_finite(sol.sum((1, 2)))
-        if not bool(ok.all()):  # singular (degenerate) samples: the eigenvector instead
+        # singular (degenerate) samples: the eigenvector instead (traced: for every sample,
+        # no host sync)
+        if traced() or not bool(ok.all()):
             P = torch.where(ok[:, None], P, _smallest_eigenvector(A))
     P = (P * d).view(-1, 3, 4)
     det = _det3(P[..., :3])
@@ -317,7 +343,7 @@ def initial_pose(
     evals = torch.linalg.eigvalsh(cov)
     flat = evals[:, 0] <= 1e-3 * evals[:, 2]
     few = (x.shape[-1] < 6) if w is None else ((w > 0).sum(-1) < 6)
-    if bool((flat | few).any()):
+    if traced() or bool((flat | few).any()):  # (traced: always, no host sync)
         if w is None:
             w = torch.ones_like(x[:, 0])
         candidates.append(_homography(x, m, w, fast))

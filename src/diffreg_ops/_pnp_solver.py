@@ -15,13 +15,13 @@ One piece (~680 lines): the state layout, the linearisation's buffers and the lo
 
 from __future__ import annotations
 
-import functools
+import contextlib
 import math
 from typing import NamedTuple
 
 import torch
 
-from ._pnp_init import initial_pose, is_finite
+from ._pnp_init import initial_pose, is_finite, traced
 
 __all__ = [
     "HAT",
@@ -29,6 +29,7 @@ __all__ = [
     "Linearization",
     "Solution",
     "Steps",
+    "grad_free",
     "homogeneous",
     "is_stationary",
     "levenberg_marquardt",
@@ -37,6 +38,7 @@ __all__ = [
     "rotation_log",
     "shared_moment_map",
     "solve",
+    "traced",
     "well_conditioned",
 ]
 
@@ -164,7 +166,7 @@ class _Problem(NamedTuple):
     sw_col: torch.Tensor | None  # (B, 1, N)
     fx: torch.Tensor  # (B, 1)
     fy: torch.Tensor  # (B, 1)
-    s: torch.Tensor | None  # (B, 1) skew; None: zero for every sample
+    s: torch.Tensor  # (B, 1) skew
     cu: torch.Tensor  # (B, N) cx - u_obs: r_u = fx x_n + s y_n + cu
     cv: torch.Tensor  # (B, N) cy - v_obs: r_v = fy y_n + cv
     gmap: torch.Tensor  # (B, 121, 43): G -> (hess (36), grad (6), cost); (121, 43) if K is shared
@@ -239,15 +241,16 @@ def moment_map(K: torch.Tensor) -> torch.Tensor:
     return K.new_zeros(K.shape[0], 121 * 43).index_copy_(1, cols, entries).view(-1, 121, 43)
 
 
-@functools.lru_cache(maxsize=8)
-def shared_moment_map(
-    fx: float, fy: float, s: float, dtype: torch.dtype, device: torch.device
-) -> torch.Tensor:
-    """:func:`moment_map` (121, 43) of one camera, cached: a batch with one K, call after
-    call (a dataset's camera), builds its map once. Read-only."""
-    with torch.inference_mode(False):  # (a normal tensor, usable in and out of it)
-        K = torch.tensor([[fx, s, 0.0], [0.0, fy, 0.0], [0.0, 0.0, 1.0]], dtype=dtype)
-        return moment_map(K[None])[0].to(device)
+def grad_free() -> contextlib.AbstractContextManager[None]:
+    """``inference_mode`` in eager, ``no_grad`` where :func:`~diffreg_ops._pnp_init.traced`
+    (inductor cannot trace inference tensors)."""
+    return torch.no_grad() if traced() else torch.inference_mode()
+
+
+def shared_moment_map(K: torch.Tensor) -> torch.Tensor:
+    """:func:`moment_map` (121, 43) of the first camera of ``K`` (B, 3, 3), for a batch
+    that shares one K (read from the tensor: no host synchronisation)."""
+    return moment_map(K[:1])[0]
 
 
 def homogeneous(x: torch.Tensor) -> torch.Tensor:
@@ -296,9 +299,7 @@ def _linearize_into(p: _Problem, st: _State) -> None:
     # (elementwise ops with out= write straight into the rows; small-matrix bmm would not)
     iz = torch.abs(p.Z, out=p.iz).clamp_min_(1e-12).reciprocal_()
     torch.mul(p.XY, p.iz_col, out=p.xy)
-    torch.addcmul(p.cu, p.fx, xn, out=p.a_ru)
-    if p.s is not None:
-        p.a_ru.addcmul_(p.s, yn)
+    torch.addcmul(p.cu, p.fx, xn, out=p.a_ru).addcmul_(p.s, yn)
     torch.addcmul(p.cv, p.fy, yn, out=p.a_rv)
     if p.sw is not None and p.sw_col is not None:
         p.a_r.mul_(p.sw_col)
@@ -369,7 +370,7 @@ def rotation_log(R: torch.Tensor) -> torch.Tensor:
     angle = torch.atan2(sin, cos)  # accurate over [0, pi]
     rvec = torch.where(sin > 0, angle / sin, 1.0) * hv  # (angle / sin(angle): 1 at angle 0)
     near_pi = cos[:, 0] < -0.5
-    if not bool(near_pi.any()):
+    if not traced() and not bool(near_pi.any()):  # (traced: no sync, both regimes)
         return rvec
     # (R + R^T) / 2 - cos I = (1 - cos) axis axis^T: its column with the largest diagonal,
     # signed to agree with vee(R - R^T) (which vanishes at pi)
@@ -444,6 +445,8 @@ class Steps(NamedTuple):
     # sample's values at the returned pose, else None; their first four are the
     # backward's (x_n, y_n, 1, 1/|Z|), their last two the residual
     rows: torch.Tensor | None
+    # the iteration budget ran out with samples still active (known without a sync)
+    exhausted: bool = False
 
 
 def levenberg_marquardt(
@@ -462,7 +465,10 @@ def levenberg_marquardt(
     the per-point rows (see :class:`Steps`).
 
     Every line below is a batched op on tiny tensors, so the loop is written for few ops:
-    they, not the arithmetic, are the cost at moderate N."""
+    they, not the arithmetic, are the cost at moderate N. Where :func:`traced`, the same
+    iteration runs out of place (:func:`_lm_plan`, :func:`_lm_step`)."""
+    if traced():
+        return _levenberg_marquardt_pure(xh, uv, K, w, R, t, max_iters, polish_iters)
     prob = _prepare(xh, uv, K, w, rows)
     # the current state, and the trial state of a step (see _State)
     st, new = _state(xh), _state(xh)
@@ -494,14 +500,8 @@ def levenberg_marquardt(
         above = decrement > torch.addcmul(atol, st.cost_col, rtol)
         st.lam.mul_(above[:, 0])
         active = above[:, 1] & alive
-        if not bool(active.any()):
-            # the damped decrement stands for the undamped one where the damping is at
-            # most 1e-6 of the diagonal: with Jacobi-scaled eigenvalues above 1e-10
-            # (`converged` requires that) it is then at most 1e4 times smaller, which the
-            # looser stationarity test of `converged` absorbs
-            tiny = not bool((damp > 1e-6 * st.diag).any())
-            rows_out = _rows_at_pose(prob, st, new, stepped)
-            return Steps(st.Rt, _as_linearization(st), decrement[:, 0] if tiny else None, rows_out)
+        if not bool(active.any()):  # the one host sync of an iteration
+            return _finish(prob, st, new, stepped, decrement[:, 0], damp)
         # (samples that are not active take no step: their trial pose is their pose, so
         # the rows stay theirs)
         sol.mul_(active[:, None, None])
@@ -516,16 +516,192 @@ def levenberg_marquardt(
         torch.where(active, (st.lam * 10).clamp_min_(1e-6), st.lam, out=st.lam)
         torch.where(accept[:, None], new.buf, st.buf, out=st.buf)
         alive = alive & (st.lam <= 1e12)
-    return Steps(st.Rt, _as_linearization(st), None, _rows_at_pose(prob, st, new, stepped))
+    # (the budget ran out with samples active; none was asked for: nothing ran out)
+    exhausted = max_iters + polish_iters > 0
+    return Steps(st.Rt, _as_linearization(st), None, None, exhausted)
 
 
-def _rows_at_pose(p: _Problem, st: _State, new: _State, stepped: bool) -> torch.Tensor | None:
-    """``p.rows`` where they hold every sample's (unweighted) values at ``st.Rt``: the last
-    linearisation was at ``st.Rt`` or at a trial pose equal to it, for every sample (a
-    rejected step leaves them at the trial; a NaN pose compares unequal)."""
-    if p.sw is not None or (stepped and not torch.equal(new.Rt, st.Rt)):
-        return None
-    return p.rows
+# ------------------------------------------------------------------ the traced solver
+#
+# The iteration of levenberg_marquardt in out-of-place ops, for torch.compile and torch.func
+# (dynamo does not trace out= into views). State: the pose Rt (B, 3, 4), its Linearization,
+# the damping lam (B,) and alive (B,). One iteration is _lm_step (the step planned by the
+# previous iteration, its accept/reject, the next plan) between two host syncs, so that a
+# compiled solver is one graph per iteration.
+
+
+class _PureProblem(NamedTuple):
+    xh: torch.Tensor  # (B, 4, N)
+    cu: torch.Tensor  # (B, N) cx - u_obs
+    cv: torch.Tensor  # (B, N) cy - v_obs
+    fx: torch.Tensor  # (B, 1)
+    fy: torch.Tensor  # (B, 1)
+    s: torch.Tensor  # (B, 1)
+    sw: torch.Tensor | None  # (B, 1, N) sqrt of the weights; None: unit weights
+    lift: torch.Tensor | None  # (B, N) see _lift
+    gmap: torch.Tensor  # (121, 43), or (B, 121, 43) per sample
+    rtol: torch.Tensor  # (2,) the decrement thresholds, see levenberg_marquardt
+    atol: torch.Tensor  # (B, 2) or (2,)
+
+
+def _linearize_pure(p: _PureProblem, Rt: torch.Tensor) -> Linearization:
+    """:func:`_linearize_into` out of place."""
+    X = Rt @ p.xh
+    Z = X[:, 2]
+    iz = Z.abs().clamp_min(1e-12).reciprocal()
+    xn, yn = (X[:, :2] * iz[:, None]).unbind(1)
+    ru = p.cu + p.fx * xn + p.s * yn
+    rv = p.cv + p.fy * yn
+    a = torch.stack(
+        [xn, yn, torch.ones_like(xn), iz, xn * xn, xn * yn, yn * yn, xn * iz, yn * iz, ru, rv], 1
+    )  # (B, 11, N) in the order _ROW_ORDER
+    if p.sw is not None:
+        a = a * p.sw
+    G = (a @ a.mT).flatten(1)
+    packed = G @ p.gmap if p.gmap.dim() == 2 else (G[:, None] @ p.gmap)[:, 0]
+    hess, grad, cost = packed.split_with_sizes([36, 6, 1], 1)
+    minz = (Z if p.lift is None else Z + p.lift).amin(-1)
+    return Linearization(cost[:, 0], grad, hess.view(-1, 6, 6), minz)
+
+
+def _retract_pure(Rt: torch.Tensor, step: torch.Tensor) -> torch.Tensor:
+    """``R <- Exp(dw) R, t <- Exp(dw) t + dt`` for ``step = (dw, dt)`` (B, 6), as
+    :func:`_retract`."""
+    dw = step[:, :3]
+    W = (dw @ HAT.to(dw)).view(-1, 3, 3)
+    theta = torch.linalg.vector_norm(dw, dim=-1)[:, None, None]
+    a, b2 = torch.sinc(theta / math.pi), torch.sinc(theta / (2 * math.pi))
+    eye = torch.eye(3, dtype=Rt.dtype, device=Rt.device)
+    bW = b2 * W
+    dR = eye + a * W + 0.5 * (bW @ bW)
+    Rt = dR @ Rt
+    return torch.cat([Rt[..., :3], Rt[..., 3:] + step[:, 3:, None]], -1)
+
+
+class _PureState(NamedTuple):
+    Rt: torch.Tensor  # (B, 3, 4)
+    lin: Linearization  # at Rt (minz in its `front` slot)
+    lam: torch.Tensor  # (B,)
+    alive: torch.Tensor  # (B,)
+
+
+class _Plan(NamedTuple):
+    step: torch.Tensor  # (B, 6) the damped Newton step (to be subtracted)
+    decrement: torch.Tensor  # (B,) its decrement
+    active: torch.Tensor  # (B,) the samples that take it
+
+
+def _lm_plan(p: _PureProblem, st: _PureState) -> tuple[_PureState, _Plan]:
+    """The damped step at ``st``, and which samples take it (levenberg_marquardt's first
+    half of an iteration)."""
+    lin = st.lin
+    diag = lin.hess.diagonal(dim1=-2, dim2=-1)
+    damp = diag.clamp_min(1e-12 * diag.amax(-1, keepdim=True)) * st.lam[:, None]
+    sol = torch.linalg.solve_ex(lin.hess + torch.diag_embed(damp), lin.grad[..., None])[0]
+    sol = sol[..., 0].nan_to_num(0.0, 0.0, 0.0)
+    decrement = torch.linalg.vecdot(lin.grad, sol)
+    above = decrement[:, None] > p.atol + lin.cost[:, None] * p.rtol
+    lam = st.lam * above[:, 0]
+    active = above[:, 1] & st.alive
+    return st._replace(lam=lam), _Plan(sol, decrement, active)
+
+
+def _lm_step(p: _PureProblem, st: _PureState, plan: _Plan) -> tuple[_PureState, _Plan]:
+    """The planned step, its per-sample accept/reject, and the next plan."""
+    Rt_new = _retract_pure(st.Rt, -plan.step * plan.active[:, None])
+    new = _linearize_pure(p, Rt_new)
+    lin = st.lin
+    accept = (new.cost <= lin.cost * (1 + 1e-12)) & (new.front > 0) & plan.active
+    lam_rejected = torch.where(plan.active, (st.lam * 10).clamp_min(1e-6), st.lam)
+    lam = torch.where(accept, st.lam * 0.1, lam_rejected)
+    a3, a1 = accept[:, None, None], accept[:, None]
+    st = _PureState(
+        torch.where(a3, Rt_new, st.Rt),
+        Linearization(
+            torch.where(accept, new.cost, lin.cost),
+            torch.where(a1, new.grad, lin.grad),
+            torch.where(a3, new.hess, lin.hess),
+            torch.where(accept, new.front, lin.front),
+        ),
+        lam,
+        st.alive & (lam <= 1e12),
+    )
+    return _lm_plan(p, st)
+
+
+def _levenberg_marquardt_pure(
+    xh: torch.Tensor,
+    uv: torch.Tensor,
+    K: torch.Tensor,
+    w: torch.Tensor | None,
+    R: torch.Tensor,
+    t: torch.Tensor,
+    max_iters: int,
+    polish_iters: int,
+) -> Steps:
+    """:func:`levenberg_marquardt` out of place (no rows, no decrement handed back)."""
+    cu, cv = (K[:, :2, 2:] - uv).unbind(1)
+    wsum = float(xh.shape[-1]) if w is None else w.sum(-1)[:, None]
+    p = _PureProblem(
+        xh=xh,
+        cu=cu,
+        cv=cv,
+        fx=K[:, 0, 0, None],
+        fy=K[:, 1, 1, None],
+        s=K[:, 0, 1, None],
+        sw=None if w is None else w.sqrt()[:, None],
+        lift=None if w is None else _lift(w),
+        gmap=shared_moment_map(K) if K.stride(0) == 0 else moment_map(K),
+        rtol=xh.new_tensor([_POLISH_RTOL, _STOP_RTOL]),
+        atol=wsum * xh.new_tensor([1e-18, 1e-24]),
+    )
+    Rt = torch.cat([R, t[:, :, None]], -1)
+    lin = _linearize_pure(p, Rt)
+    st = _PureState(Rt, lin, torch.full_like(lin.cost, 1e-6), is_finite(lin.cost))
+    st, plan = _lm_plan(p, st)
+    exhausted = max_iters + polish_iters > 0  # (as levenberg_marquardt's)
+    for _ in range(max_iters + polish_iters):
+        if not bool(plan.active.any()):  # the one host sync of an iteration
+            exhausted = False
+            break
+        st, plan = _lm_step(p, st, plan)
+    return Steps(st.Rt, _as_pure_linearization(st.lin), None, None, exhausted)
+
+
+def _as_pure_linearization(lin: Linearization) -> Linearization:
+    """``front`` from the smallest depth (the pure state carries the depth there)."""
+    return lin._replace(front=lin.front > 0)
+
+
+def _finish(
+    p: _Problem,
+    st: _State,
+    new: _State,
+    stepped: bool,
+    decrement: torch.Tensor,
+    damp: torch.Tensor,
+) -> Steps:
+    """The loop's result once no sample is active, with the two shortcuts it allows.
+
+    * ``decrement``: the damped decrement stands for the undamped one where the damping
+      is at most 1e-6 of the diagonal: with Jacobi-scaled eigenvalues above 1e-10
+      (``converged`` requires that) it is then at most 1e4 times smaller, which the looser
+      stationarity test of ``converged`` absorbs;
+    * ``rows``: ``p.rows`` hold every sample's (unweighted) values at ``st.Rt`` where the
+      last linearisation was at ``st.Rt`` or at a trial pose equal to it, for every sample
+      (a rejected step leaves them at the trial; a NaN pose compares unequal).
+
+    Both tests are read in one host sync; where the solver is :func:`traced` neither is
+    taken (no sync: the caller computes the decrement, the backward its geometry)."""
+    lin = _as_linearization(st)
+    if traced():
+        return Steps(st.Rt, lin, None, None)
+    damped = (damp > 1e-6 * st.diag).any()
+    moved = (new.Rt != st.Rt).any() if stepped else torch.zeros_like(damped)
+    if p.sw is not None:
+        moved = torch.ones_like(damped)
+    tests = torch.stack([damped, moved]).tolist()
+    return Steps(st.Rt, lin, None if tests[0] else decrement, None if tests[1] else p.rows)
 
 
 def _prepare(
@@ -556,13 +732,8 @@ def _prepare(
     fx, fy, s = K[:, 0, 0, None], K[:, 1, 1, None], K[:, 0, 1, None]
     # one K for the whole batch (expanded, stride 0): one map, applied by one mm
     shared = K.stride(0) == 0
-    if shared:
-        (fx0, s0), (_, fy0) = K[0, :2, :2].tolist()
-        gmap = shared_moment_map(fx0, fy0, s0, K.dtype, K.device)
-        skew = s0 != 0
-    else:
-        gmap = moment_map(K)
-        skew = bool((s != 0).any())
+    # (the skew term is always applied: testing for a zero skew would cost a host sync)
+    gmap = shared_moment_map(K) if shared else moment_map(K)
     G = xh.new_empty(B, 11, 11)
     X = xh.new_empty(B, 3, N)
     row = a.unbind(1)
@@ -574,7 +745,7 @@ def _prepare(
         sw_col=sw_col,
         fx=fx,
         fy=fy,
-        s=s if skew else None,
+        s=s,
         cu=cu,
         cv=cv,
         gmap=gmap,
@@ -621,6 +792,7 @@ class Solution(NamedTuple):
     converged: torch.Tensor  # (B,) bool
     hess_gn: torch.Tensor  # (B, 6, 6) Gauss-Newton Hessian at the solution
     rows: torch.Tensor | None  # (B, 11, N) the rows at the solution (see Steps.rows)
+    exhausted: bool = False  # see Steps.exhausted
 
 
 def solve(
@@ -648,15 +820,15 @@ def solve(
         them); ``converged`` requires a finite, stationary, well-conditioned solution with
         every weighted point in front of the camera.
     """
-    # (inference mode: the solver's hundreds of small ops dispatch faster; its outputs
-    # are cloned out of it)
+    # (inference mode in eager: the solver's hundreds of small ops dispatch faster; its
+    # outputs are cloned out of it; no_grad where traced, see grad_free)
     B, _, N = xh.shape
     uv = uvh[:, :2]
     # one scratch buffer for the rows of the initialisation's DLT and then of the solver,
     # which the backward starts from where they are at the solution (made outside
     # inference mode, so that autograd may save them)
     scratch = xh.new_empty(B, 12, N)
-    with torch.inference_mode():
+    with grad_free():
         if pose_init is None:
             R0, t0 = initial_pose(xh[:, :3], uv, K, w, uv_h=uvh, scratch=scratch)
         else:
@@ -675,4 +847,4 @@ def solve(
         out = (R, t, rotation_log(R), cost, converged, lin.hess)
     R, t, rvec, cost, converged, hess_gn = (a.clone() for a in out)
     rows = None if steps.rows is None else scratch[:, :11]
-    return Solution(R, t, rvec, cost, converged, hess_gn, rows)
+    return Solution(R, t, rvec, cost, converged, hess_gn, rows, steps.exhausted)

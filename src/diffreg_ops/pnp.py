@@ -27,8 +27,7 @@ from torch import nn
 
 from ._checks import check_choice, check_correspondences, check_like, check_shape
 from ._pnp_backward import BPnPFunction
-from ._pnp_init import is_finite
-from ._pnp_solver import homogeneous
+from ._pnp_init import is_finite, traced
 
 __all__ = ["BPnP", "PnPSolution", "bpnp"]
 
@@ -83,7 +82,8 @@ def bpnp(
     the batch (no Python loop over samples), and differentiates the minimiser exactly by the
     implicit function theorem: gradients flow from ``R``, ``t`` (and ``rvec``, ``cost``) to
     ``points_3d``, ``points_2d``, ``K`` and ``weights``. Computation is in float64 whatever
-    the input dtype; the outputs come back in the input dtype.
+    the input dtype (and under ``torch.autocast``, which leaves float64 alone); the outputs
+    come back in the input dtype, float32 for bfloat16 and float16 input.
 
     Args:
         points_3d: :math:`(B, N, 3)` world points, ``N >= 4``.
@@ -128,13 +128,18 @@ def bpnp(
     check_choice(hessian, "hessian", Hessian)
     dims, Kb = check_correspondences(points_3d, points_2d, K, min_points=4, what="PnP")
     B, N = dims["B"], dims["N"]
+    # (under torch.compile and torch.func no check may read a value: see _check_weights)
+    trace = traced()
     if weights is not None:
         check_shape(weights, "weights", ("B", "N"), dims)
         check_like(weights, "weights", points_3d, "points_3d")
-        if bool((weights < 0).any()):
+        if not trace and bool((weights < 0).any()):
             raise ValueError("weights: must be non-negative")
     if max_iters < 0 or polish_iters < 0:
         raise ValueError("max_iters, polish_iters: must be non-negative")
+    if pose_init is not None:
+        check_shape(pose_init[0], "pose_init[0]", ("B", 3, 3), dims)
+        check_shape(pose_init[1], "pose_init[1]", ("B", 3), dims)
 
     dtype, dev, f64 = points_3d.dtype, points_3d.device, torch.float64
     x, uv = (points_3d, points_2d) if dtype == f64 else (points_3d.to(f64), points_2d.to(f64))
@@ -152,7 +157,10 @@ def bpnp(
         valid = is_finite(probe)
         if w is not None:
             valid = valid & ((w > 0).sum(-1) >= 4)
-        all_valid = bool(valid.all())
+            if trace:  # (a negative weight, where it cannot raise: an invalid sample)
+                valid = valid & (w >= 0).all(-1)
+        # (one host sync in eager: the substitution below is skipped when all are valid)
+        all_valid = not trace and bool(valid.all())
     if not all_valid:
         dx, duv, dK = _dummy_problem(N, f64, dev)
         x = torch.where(valid[:, None, None], x, dx)
@@ -160,24 +168,21 @@ def bpnp(
         Kd = torch.where(valid[:, None, None], Kd, dK)
         if w is not None:
             w = torch.where(valid[:, None], w, torch.ones_like(w))
-    with torch.no_grad():
-        # points-last layout (B, k, N) for the solver, homogeneous (its transforms and
-        # projections are then plain matrix products)
-        xh, uvh = homogeneous(x.mT), homogeneous(uv.mT)
-        init = None  # the closed-form initialisation, run by the solver
-        if pose_init is not None:
-            R_init, t_init = pose_init
-            check_shape(R_init, "pose_init[0]", ("B", 3, 3), dims)
-            check_shape(t_init, "pose_init[1]", ("B", 3), dims)
-            R0, t0 = R_init.detach().to(f64), t_init.detach().to(f64)
+    R0 = t0 = None  # None: the closed-form initialisation, run by the solver
+    if pose_init is not None:
+        with torch.no_grad():
+            R0, t0 = pose_init[0].detach().to(f64), pose_init[1].detach().to(f64)
             ok = torch.isfinite(R0).flatten(1).all(-1) & torch.isfinite(t0).all(-1) & valid
             R0 = torch.where(ok[:, None, None], R0, torch.eye(3, dtype=f64, device=dev))
             t0 = torch.where(ok[:, None], t0, torch.zeros_like(t0))
-            init = (R0, t0)
 
-    # the cost at the solution comes out of the solver, differentiable (envelope theorem)
-    R, t, rvec, cost, converged = BPnPFunction.apply(
-        x, uv, Kd, w, init, xh, uvh, max_iters, polish_iters, hessian
+    # the cost at the solution comes out of the solver, differentiable (envelope theorem);
+    # samples that run out of iterations get a zero gradient: warn when one is wanted
+    warn = torch.is_grad_enabled() and any(
+        a is not None and a.requires_grad for a in (points_3d, points_2d, K, weights)
+    )
+    R, t, rvec, cost, converged, _, _ = BPnPFunction.apply(
+        x, uv, Kd, w, R0, t0, max_iters, polish_iters, hessian, warn
     )
     if not all_valid:
         converged = converged & valid
@@ -185,8 +190,11 @@ def bpnp(
         t = torch.where(valid[:, None], t, torch.zeros_like(t))
         rvec = torch.where(valid[:, None], rvec, torch.zeros_like(rvec))
         cost = torch.where(valid, cost, torch.full_like(cost, float("inf")))
-    if dtype != f64:
-        R, t, rvec, cost = R.to(dtype), t.to(dtype), rvec.to(dtype), cost.to(dtype)
+    # half-precision input comes back in float32: a pose rounded to 8 or 11 bits would lose
+    # the accuracy of the float64 solve for nothing
+    out = dtype if dtype in (torch.float32, f64) else torch.float32
+    if out != f64:
+        R, t, rvec, cost = R.to(out), t.to(out), rvec.to(out), cost.to(out)
     return PnPSolution(R, t, rvec, cost, converged)
 
 

@@ -127,7 +127,8 @@ def pnp_ransac(
 
     Returns:
         A :class:`RansacSolution`; gradients flow from ``R``, ``t``, ``rvec`` and ``cost`` to
-        the inlier correspondences through :func:`bpnp`.
+        the inlier correspondences through :func:`bpnp`. Its poses have :func:`bpnp`'s
+        dtype (the input's; float32 for half-precision input), also under autocast.
 
     Raises:
         ShapeError: wrong shapes, or fewer points than ``sample_size``.
@@ -165,7 +166,8 @@ def pnp_ransac(
             )
     dev, f64 = points_3d.device, torch.float64
 
-    with torch.no_grad():
+    # (the hypotheses are scored in float32 on purpose: autocast must not lower it further)
+    with torch.no_grad(), torch.autocast(dev.type, enabled=False):
         x = points_3d.detach().to(f64).transpose(1, 2)  # (B, 3, N)
         uv = points_2d.detach().to(f64).transpose(1, 2)
         Kd = Kb.detach().to(f64)
