@@ -217,3 +217,34 @@ def test_evaluation_protocols_and_errors() -> None:
         metrics.EvaluationProtocol.named("2d3dmatr", depth_limit=0.0)
     with pytest.raises(ValueError, match="depth_limit"):
         metrics.RegistrationEvaluator(protocol=p, depth_limit=5.0)
+
+
+def test_registration_recall_interval_brackets_the_recall_and_narrows_with_pairs() -> None:
+    def evaluator(n: int) -> metrics.RegistrationEvaluator:
+        ev = metrics.RegistrationEvaluator()
+        for scene in ("a", "b"):  # 3 of 4 pairs register in each scene
+            rmse = [0.05, 0.05, 0.05, 0.5] * (n // 8)
+            ev.add(
+                scene,
+                inlier_ratio=[0.2] * len(rmse),
+                rmse=rmse,
+                rre=[1.0] * len(rmse),
+                rte=[0.1] * len(rmse),
+            )
+        return ev
+
+    small, large = evaluator(40), evaluator(800)
+    lo_s, hi_s = small.registration_recall_interval()
+    lo_l, hi_l = large.registration_recall_interval()
+    assert lo_s < 0.75 < hi_s and lo_l < 0.75 < hi_l
+    assert hi_l - lo_l < (hi_s - lo_s) / 2  # the width falls as 1/sqrt(pairs)
+    # the binomial standard error: 1.96 sqrt(p (1 - p) / n) on each side
+    assert abs((hi_l - lo_l) / 2 - 1.96 * (0.75 * 0.25 / 800) ** 0.5) < 0.01
+    # one scene where every pair registers has no spread there
+    ev = metrics.RegistrationEvaluator()
+    ev.add("c", inlier_ratio=[0.2] * 3, rmse=[0.01] * 3, rre=[1.0] * 3, rte=[0.1] * 3)
+    assert ev.registration_recall_interval() == (1.0, 1.0)
+    with pytest.raises(ValueError, match="confidence"):
+        ev.registration_recall_interval(confidence=1.0)
+    with pytest.raises(ValueError, match="no pair"):
+        metrics.RegistrationEvaluator().registration_recall_interval()

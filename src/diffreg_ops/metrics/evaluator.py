@@ -306,6 +306,52 @@ class RegistrationEvaluator:
             rte=errors([s.rte for s in scenes]),
         )
 
+    def registration_recall_interval(
+        self, confidence: float = 0.95, resamples: int = 2000, seed: int = 0
+    ) -> tuple[float, float]:
+        """A bootstrap interval of :meth:`summary`'s registration recall, over pairs.
+
+        Each resample draws, within every scene, as many of its pairs as it has, with
+        replacement, and takes the mean over scenes of their RR (the summary's
+        definition); the interval is the central ``confidence`` share of the resamples.
+        On 100 pairs at RR 75 % it is about +-8 points wide.
+
+        Args:
+            confidence: in ``(0, 1)``.
+            resamples: bootstrap resamples (>= 1).
+            seed: the draws' seed.
+
+        Returns:
+            ``(low, high)``, fractions in ``[0, 1]``.
+
+        Raises:
+            ValueError: no pair added, or ``confidence`` / ``resamples`` out of range.
+
+        Example:
+            >>> ev = RegistrationEvaluator()
+            >>> ev.add("a", inlier_ratio=[0.2] * 4, rmse=[0.05, 0.05, 0.05, 0.5],
+            ...        rre=[1.0] * 4, rte=[0.1] * 4)
+            >>> low, high = ev.registration_recall_interval()
+            >>> 0.0 <= low <= 0.75 <= high <= 1.0
+            True
+        """
+        if not 0 < confidence < 1:
+            raise ValueError(f"confidence: expected in (0, 1), got {confidence!r}")
+        if resamples < 1:
+            raise ValueError(f"resamples: expected >= 1, got {resamples!r}")
+        if not self._pairs:
+            raise ValueError("RegistrationEvaluator: no pair has been added")
+        gen = torch.Generator().manual_seed(seed)
+        total = torch.zeros(resamples, dtype=torch.float64)
+        for rows in self._pairs.values():
+            ok = torch.tensor([r[2] < self.rmse_threshold for r in rows], dtype=torch.float64)
+            draw = torch.randint(0, len(rows), (resamples, len(rows)), generator=gen)
+            total += ok[draw].mean(dim=1)
+        rr = total / len(self._pairs)
+        tail = (1 - confidence) / 2
+        q = torch.quantile(rr, torch.tensor([tail, 1 - tail], dtype=torch.float64))
+        return float(q[0]), float(q[1])
+
     def scenes_without_errors(self) -> list[str]:
         """The scenes with no RRE/RTE (no registered pair, or, with ``errors_over="all"``,
         no pair with finite errors)."""

@@ -211,11 +211,13 @@ def evaluate_command(
         protocol=protocol,
     )
     s = ev.summary()
+    low, high = ev.registration_recall_interval()
     print(ev.table(), file=out)
     print(
         f"{s.num_pairs} pairs in {time.perf_counter() - t0:.1f} s: "
         f"IR {100 * s.inlier_ratio:.1f} %, "
-        f"FMR {100 * s.feature_matching_recall:.1f} %, RR {100 * s.registration_recall:.1f} %, "
+        f"FMR {100 * s.feature_matching_recall:.1f} %, RR {100 * s.registration_recall:.1f} % "
+        f"(95 % interval {100 * low:.1f}-{100 * high:.1f}, bootstrap over pairs), "
         f"RRE {s.rre:.2f} deg, RTE {s.rte:.3f} m",
         file=out,
     )
