@@ -62,21 +62,25 @@ def _squared_errors(
 
 def _draw_minimal_sets(
     B: int, H: int, N: int, k: int, device: torch.device, generator: torch.Generator | None
-) -> torch.Tensor:
-    """(B, H, k) indices, distinct within each set."""
+) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """(B, H, k) indices, and where a set repeats an index (None: never).
+
+    Small N: the top k of random keys, distinct by construction. Large N: drawn with
+    replacement, the sets with a repeated index drawn again once; the few that still
+    repeat one (about (k^2 / 2N)^2 of them, 2e-4 at N = 1000) are flagged for the caller
+    to discard. No host sync (a redraw-until-distinct loop would cost one per pass)."""
     if N <= 256:
         keys = torch.rand(B, H, N, generator=generator, device=device)
-        return keys.topk(k, dim=-1).indices
-    # large N: draw with replacement and redraw the (rare) sets with a repeated index
-    idx = torch.randint(0, N, (B, H, k), generator=generator, device=device)
-    for _ in range(8):
+        return keys.topk(k, dim=-1).indices, None
+
+    def repeats(idx: torch.Tensor) -> torch.Tensor:
         s = idx.sort(-1).values
-        dup = (s[..., 1:] == s[..., :-1]).any(-1)
-        if not bool(dup.any()):
-            break
-        fresh = torch.randint(0, N, (B, H, k), generator=generator, device=device)
-        idx = torch.where(dup[..., None], fresh, idx)
-    return idx
+        return (s[..., 1:] == s[..., :-1]).any(-1)
+
+    idx = torch.randint(0, N, (B, H, k), generator=generator, device=device)
+    fresh = torch.randint(0, N, (B, H, k), generator=generator, device=device)
+    idx = torch.where(repeats(idx)[..., None], fresh, idx)
+    return idx, repeats(idx)
 
 
 def pnp_ransac(
@@ -198,7 +202,7 @@ def pnp_ransac(
             drawn = num_hypotheses  # no hypotheses
         while drawn < num_hypotheses:
             H = min(round_size, num_hypotheses - drawn)
-            idx = _draw_minimal_sets(B, H, N, k, dev, generator)  # (B, H, k)
+            idx, repeated = _draw_minimal_sets(B, H, N, k, dev, generator)  # (B, H, k)
             flat = idx.reshape(B, 1, H * k)
             xs = torch.gather(x, 2, flat.expand(B, 3, H * k)).reshape(B, 3, H, k).transpose(1, 2)
             us = torch.gather(uv, 2, flat.expand(B, 2, H * k)).reshape(B, 2, H, k).transpose(1, 2)
@@ -223,6 +227,8 @@ def pnp_ransac(
                 err = torch.where(ok, err, torch.full_like(err, float("inf")))
                 score[:, h0 : h0 + step] = err.clamp_max(thr2).sum(-1)
                 count[:, h0 : h0 + step] = (err < thr2).sum(-1)
+            if repeated is not None:  # (a set with a repeated index is not a minimal set)
+                score = torch.where(repeated, float("inf"), score)
             s_best, h_best = score.min(-1)
             better = s_best < best_score
             ar = torch.arange(B, device=dev)
@@ -232,6 +238,7 @@ def pnp_ransac(
             best_score = torch.where(better, s_best, best_score)
             drawn += H
             # adaptive termination: enough draws for an all-inlier set with this confidence
+            # (the one host sync of a round)
             ratio = (best_count.double() / n_valid).clamp(1e-12, 1 - 1e-12)
             needed = math.log(1 - confidence) / torch.log1p(-(ratio**k)).clamp_max(-1e-300)
             if bool((needed <= drawn).all()):
