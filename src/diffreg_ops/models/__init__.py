@@ -41,6 +41,7 @@ from .matching import (
 from .model import Encoding, ModelConfig, ModelOutput, ReferenceModel, Registration
 from .prior import StandInDepthPrior, load_diffusers_prior
 from .train import (
+    CheckpointError,
     DataConfig,
     TrainConfig,
     load_checkpoint,
@@ -53,6 +54,7 @@ from .train_prior import PriorTrainConfig, load_prior_config, train_prior
 from .verification import VerifiedPairs, kabsch, refit_rigid, rigid_ransac, verify_patch_pairs
 
 __all__ = [
+    "CheckpointError",
     "CoarseAttention",
     "Correspondences",
     "DataConfig",

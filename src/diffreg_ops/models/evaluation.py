@@ -197,6 +197,8 @@ def evaluate_command(
     if test_root is not None:
         data_cfg.test_root = test_root
     data = make_dataset(data_cfg, "test")
+    if train_cfg.threads > 0:  # the config's thread count: results then repeat across hosts
+        torch.set_num_threads(train_cfg.threads)
     t0 = time.perf_counter()
     ev = evaluate(
         model,
