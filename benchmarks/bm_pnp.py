@@ -1,6 +1,11 @@
 """BPnP: speed, accuracy and gradient error, side by side with the PnP layers people use.
 
-    python benchmarks/bm_pnp.py [--quick] [--json out.json] [--cpu-time]
+    python benchmarks/bm_pnp.py [--quick] [--json out.json] [--cpu-time] [--compiled]
+
+``--compiled`` runs only the compiled-path comparison instead: ``torch.compile`` (inductor)
+of a function calling ``bpnp`` at B=16, N=1000, float64, forward+backward, against eager
+and the OpenCV loop's forward in the same run, after warm-up; it prints the compile time
+(first call) and the largest relative difference from eager (values and gradients).
 
 Peers, all measured in this run on the same problems:
 * ``opencv_loop``: a per-sample loop of ``cv2.solvePnP(SOLVEPNP_ITERATIVE)`` (forward only);
@@ -15,6 +20,8 @@ Problems: world points whose camera depth is 6-8 m, f = 800, 640x480, 1 px pixel
 from __future__ import annotations
 
 import math
+import sys
+import time
 
 import cv2
 import numpy as np
@@ -165,8 +172,50 @@ def gradient_error(fn, ref, x: torch.Tensor, uv: torch.Tensor, K: torch.Tensor) 
     return float((analytic - fd).norm() / fd.norm())
 
 
+def compiled_path(args) -> None:  # type: ignore[no-untyped-def]
+    """bpnp compiled by inductor (the solver's per-iteration step is one graph between
+    its host syncs) against eager and the OpenCV loop, B=16 N=1000 float64."""
+    x, uv, K, _, _ = make_problem(16, 1000, torch.float64)
+    compiled = torch.compile(ours)
+    start = time.perf_counter()
+    fwd_bwd(compiled, x, uv, K)()
+    compile_s = time.perf_counter() - start
+    start = time.perf_counter()
+    fwd_bwd(compiled, x, uv, K)()  # (a recompile would show here)
+    second_s = time.perf_counter() - start
+
+    def values_and_grads(fn):  # type: ignore[no-untyped-def]
+        xr, ur = x.clone().requires_grad_(), uv.clone().requires_grad_()
+        R, t = fn(xr, ur, K)
+        gx, gu = torch.autograd.grad((R * torch.arange(9.0).view(3, 3)).sum() + t.sum(), [xr, ur])
+        return [R, t, gx, gu]
+
+    diff = max(
+        float((a - b).abs().max().detach() / b.abs().max().detach())
+        for a, b in zip(values_and_grads(compiled), values_and_grads(ours), strict=True)
+    )
+    case, mrt = "B=16 N=1000 float64", args.min_run_time
+    rows = [
+        measure(lambda: opencv_loop(x, uv, K), case, "opencv_loop fwd", mrt),
+        measure(fwd_bwd(ours, x, uv, K), case, "ours eager", mrt),
+        measure(fwd_bwd(compiled, x, uv, K), case, "ours compiled", mrt),
+        measure(lambda: compiled(x, uv, K), case, "ours compiled fwd", mrt),
+    ]
+    report("bpnp compiled (inductor) vs eager, forward+backward", rows, args, baseline="ours eager")
+    cv = rows[0].median_ms
+    print(
+        f"\nvs the OpenCV loop's forward: eager {rows[1].median_ms / cv:.2f}x, compiled "
+        f"{rows[2].median_ms / cv:.2f}x; compile time {compile_s:.1f} s (first call), "
+        f"second call {second_s:.3f} s; largest relative difference from eager {diff:.1e}"
+    )
+
+
 def main() -> None:
-    args = parse_args(__doc__ or "")
+    compiled = "--compiled" in sys.argv[1:]
+    args = parse_args(__doc__ or "", [a for a in sys.argv[1:] if a != "--compiled"])
+    if compiled:
+        compiled_path(args)
+        return
     rows: list[Row] = []
     acc_rows: list[Row] = []
     if args.quick:

@@ -257,9 +257,17 @@ def test_func_grad_through_pnp_ransac_refinement() -> None:
     # within its tolerance: the gradients then agree to the ~1e-9 of docs/pnp.rst)
     got = torch.func.grad(loss)(x)
     assert float((got - ref).norm() / ref.norm()) <= 1e-8
-    # vmap over RANSAC's sampling: torch.func refuses random ops under vmap
+
+    # jacrev; jacfwd maps its tangents with vmap, which refuses RANSAC's random draws
+    # unless told that they are the same for every tangent
+    def t_of(a: torch.Tensor) -> torch.Tensor:
+        return dro.pnp_ransac(a, uv, K, generator=torch.Generator().manual_seed(0)).t
+
+    J = torch.autograd.functional.jacobian(t_of, x)
+    for got_J in (torch.func.jacrev(t_of)(x), torch.func.jacfwd(t_of, randomness="same")(x)):
+        assert float((got_J - J).norm() / J.norm()) <= 1e-8
     with pytest.raises(RuntimeError, match="random"):
-        torch.func.vmap(lambda a: dro.pnp_ransac(a[None], uv[:1], K).t)(x)
+        torch.func.jacfwd(t_of)(x)
 
 
 # ------------------------------------------------------------------ mixed precision

@@ -12,8 +12,9 @@ Gauss-Newton polish steps, so that the gradient of ``C`` vanishes to working pre
 
 Backward: the implicit function theorem in the 6-D tangent space at the solution
 (``_pnp_backward``): one batched 6x6 solve and one closed-form vector-Jacobian product of
-the stationarity condition, linear in N in time and memory. The backward is not itself
-differentiable (``once_differentiable``: no double backward).
+the stationarity condition, linear in N in time and memory. The backward is itself
+differentiable (double backward), and the layer works under ``torch.compile`` and the
+``torch.func`` transforms (docs/pnp.rst, "Compiled and transformed models").
 
 This module validates the input, isolates invalid samples and holds the public API.
 """
@@ -108,9 +109,12 @@ def bpnp(
         ``converged=False``, finite ``R``, ``t`` and zero gradient; the other samples are
         unaffected. A singular K (``fx fy = 0``) counts as invalid input.
 
-        The gradients are first order only: the backward is ``once_differentiable``, so
-        there is no double backward (a gradient taken with ``create_graph=True`` has no
-        graph back to the inputs; differentiating it raises).
+        The backward is differentiable again (``create_graph=True``: exact second
+        derivatives with ``hessian="exact"``), and ``torch.func.grad``, ``jacrev``,
+        ``jacfwd`` and ``vmap`` apply. If the iteration budget runs out with samples
+        unconverged while a gradient is wanted, a ``UserWarning`` says how many (they get
+        a zero gradient). Under ``torch.compile`` and ``torch.func`` a negative weight
+        cannot raise (that would need a host sync): its sample comes back unconverged.
 
     Raises:
         ShapeError: wrong ranks or sizes, mismatched ``B`` or ``N``, or ``N < 4``.
