@@ -14,6 +14,7 @@ from collections import Counter
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from typing import Any
+from unittest import mock
 
 import pytest
 import torch
@@ -21,6 +22,7 @@ from torch._dynamo.utils import counters
 from torch.utils._python_dispatch import TorchDispatchMode
 
 import diffreg_ops as dro
+from diffreg_ops import _pnp_solver as solver
 
 from .test_pnp import make_problem
 from .test_ransac import with_outliers
@@ -145,11 +147,12 @@ def test_compiled_ransac_equals_eager(compiled: dict[str, Callable[..., Any]]) -
 def _gradgradcheck_bpnp(wrt: str, weighted: bool, seed: int = 1) -> bool:
     x, uv, K, _, _ = make_problem(B=2, N=8, noise=1.0, seed=seed)
     w = 0.2 + torch.rand(2, 8, dtype=F64, generator=torch.Generator().manual_seed(3))
-    inputs = {"points_3d": x, "points_2d": uv, "K": K.clone(), "weights": w if weighted else None}
+    inputs: dict[str, Any] = {
+        "points_3d": x, "points_2d": uv, "K": K.clone(), "weights": w if weighted else None
+    }  # fmt: skip
 
     def fn(a: torch.Tensor) -> tuple[torch.Tensor, ...]:
-        args = dict(inputs, **{wrt: a})
-        sol = dro.bpnp(args["points_3d"], args["points_2d"], args["K"], args["weights"])
+        sol = dro.bpnp(**dict(inputs, **{wrt: a}))
         assert bool(sol.converged.all())
         return sol.R, sol.t, sol.rvec, sol.cost
 
@@ -352,25 +355,13 @@ def _bpnp_syncs(B: int, N: int, seed: int = 0) -> tuple[int, int, int]:
     """(forward syncs, backward syncs, linearisations) of one bpnp call."""
     x, uv, K, _, _ = make_problem(B=B, N=N, noise=1.0, seed=seed)
     xr = x.requires_grad_()
-    from diffreg_ops import _pnp_solver as solver
-
-    calls = Counter[str]()
-    original = solver._linearize_into
-
-    def spy(*args: Any) -> None:
-        calls["lin"] += 1
-        original(*args)
-
-    solver._linearize_into = spy  # type: ignore[assignment]
-    try:
-        with count_syncs() as fwd:
-            sol = dro.bpnp(xr, uv, K)
-            loss = _probe_loss(sol)
-    finally:
-        solver._linearize_into = original  # type: ignore[assignment]
+    lin = solver._linearize_into
+    with mock.patch.object(solver, "_linearize_into", wraps=lin) as spy, count_syncs() as fwd:
+        sol = dro.bpnp(xr, uv, K)
+        loss = _probe_loss(sol)
     with count_syncs() as bwd:
         loss.backward()
-    return sum(fwd.values()), sum(bwd.values()), calls["lin"]
+    return sum(fwd.values()), sum(bwd.values()), spy.call_count
 
 
 def test_bpnp_host_syncs_do_not_grow_with_batch_or_points() -> None:

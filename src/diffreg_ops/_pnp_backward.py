@@ -673,16 +673,15 @@ def pose_jvp_pure(
         dw = None
     needs = Needs(dx is not None, duv is not None, dK is not None, dw is not None)
 
-    def rep(a: torch.Tensor | None) -> torch.Tensor | None:
-        return None if a is None else a.repeat(7, *([1] * (a.dim() - 1)))
+    def rep(a: torch.Tensor) -> torch.Tensor:  # the batch 7 times, row-major
+        return a.repeat(7, *([1] * (a.dim() - 1)))
 
-    xr, uvr, Kr, Rr = rep(x), rep(uv), rep(K), rep(R)
-    assert xr is not None and uvr is not None and Kr is not None and Rr is not None
+    Kr, Rr = rep(K), rep(R)
     basis = torch.eye(7, 6, dtype=x.dtype, device=x.device)
     v = basis.repeat_interleave(B, 0)  # row k of the 7 for every sample: e_k, then 0
     cost_grad = (1.0 - basis.sum(-1)).repeat_interleave(B, 0)
-    geo = geometry_pure(xr.mT, uvr.mT, Kr, Rr, rep(t))  # type: ignore[arg-type]
-    rows = stationarity_vjp_pure(geo, Kr, rep(w), Rr, v, needs, cost_grad)
+    geo = geometry_pure(rep(x).mT, rep(uv).mT, Kr, Rr, rep(t))
+    rows = stationarity_vjp_pure(geo, Kr, None if w is None else rep(w), Rr, v, needs, cost_grad)
     total = x.new_zeros(7, B)
     for g, d in zip(rows, (dx, duv, dK, dw), strict=True):
         if g is not None and d is not None:
