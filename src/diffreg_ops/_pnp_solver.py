@@ -10,7 +10,8 @@ per solve, and elementwise ops write into them with ``out=``.
 All derivatives are taken in the camera-frame chart ``R <- Exp(dw) R, t <- Exp(dw) t + dt``
 (``xi = (dw, dt)``); :mod:`diffreg_ops._pnp_backward` differentiates the solution.
 
-One piece (~680 lines): the state layout, the linearisation's buffers and the loop are one design.
+One piece (~850 lines): the state layout, the linearisation's buffers and the loop are one design;
+its out-of-place copy for torch.compile and torch.func (``_lm_step``) mirrors that loop.
 """
 
 from __future__ import annotations
