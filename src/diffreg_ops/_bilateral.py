@@ -31,8 +31,10 @@ from functools import cache
 from typing import Any
 
 import torch
+import torch.nn.functional as F
 
 from . import _morphology as mo
+from ._func import first_order_only, fold_vmap, transforms_active
 
 __all__: list[str] = []
 
@@ -204,27 +206,71 @@ class _Bilateral(torch.autograd.Function):
     @staticmethod
     def backward(ctx: Any, g: Tensor, *_: Tensor) -> tuple[Tensor | None, None, None, None]:
         x, y, den, *weights = ctx.saved_tensors
-        radius, sigma_color, sigma_space = ctx.options
-        r, (H, W) = radius, x.shape[-2:]
-        k = -1.0 / sigma_color**2  # 2 c
         a = g / den
-        centre = a.clone()
-        p = mo.pad_reflect101(x, r)
-        gp = torch.zeros_like(p)
-        # three buffers for every tap: a fresh map-sized tensor per op costs its page faults
-        u, d, e = (torch.empty_like(x) for _ in range(3))
-        pairs = _pairs(p, r, sigma_color, sigma_space, tuple(weights))
-        for _wq, (wf, vf, wb, vb), (rows, cols) in pairs:
-            # tap +o: the neighbour is the padded cell p + o; tap -o: the cell p - o
-            for w, v, (rr, cc) in (
-                (wf, vf, (rows, cols)),
-                (wb, vb, (_mirror(rows, r, H), _mirror(cols, r, W))),
-            ):
-                torch.mul(w, a, out=u)
-                torch.sub(v, x, out=d).mul_(torch.sub(v, y, out=e))  # a t_pq = k u d
-                centre.addcmul_(d, u, value=-k)
-                gp[:, rr, cc].addcmul_(d, u, value=k).add_(u)
-        return centre + mo.fold_reflect101(gp, x, r), None, None, None
+        # torch.func, and create_graph=True, need the backward without out= arguments
+        plain = transforms_active() or torch.is_grad_enabled()
+        backward = _backward_out_of_place if plain else _backward_in_place
+        grad = backward(x, y, a, tuple(weights), ctx.options)
+        # the range weights are saved as constants: a second derivative would miss them
+        (out,) = first_order_only((grad,), "the bilateral blur of densify_depth", x)
+        return out, None, None, None
+
+    @staticmethod
+    def vmap(info: Any, in_dims: tuple[Any, ...], *args: Any) -> tuple[Any, Any]:
+        return fold_vmap(_Bilateral, info, in_dims, *args)
+
+
+_Options = tuple[int, float, float]  # radius, sigma_color, sigma_space
+
+
+def _backward_in_place(
+    x: Tensor, y: Tensor, a: Tensor, weights: tuple[Tensor, ...], options: _Options
+) -> Tensor:
+    """The backward of :class:`_Bilateral` given ``a = g / D``, in reused buffers."""
+    radius, sigma_color, sigma_space = options
+    r, (H, W) = radius, x.shape[-2:]
+    k = -1.0 / sigma_color**2  # 2 c
+    centre = a.clone()
+    p = mo.pad_reflect101(x, r)
+    gp = torch.zeros_like(p)
+    # three buffers for every tap: a fresh map-sized tensor per op costs its page faults
+    u, d, e = (torch.empty_like(x) for _ in range(3))
+    pairs = _pairs(p, r, sigma_color, sigma_space, weights)
+    for _wq, (wf, vf, wb, vb), (rows, cols) in pairs:
+        # tap +o: the neighbour is the padded cell p + o; tap -o: the cell p - o
+        for w, v, (rr, cc) in (
+            (wf, vf, (rows, cols)),
+            (wb, vb, (_mirror(rows, r, H), _mirror(cols, r, W))),
+        ):
+            torch.mul(w, a, out=u)
+            torch.sub(v, x, out=d).mul_(torch.sub(v, y, out=e))  # a t_pq = k u d
+            centre.addcmul_(d, u, value=-k)
+            gp[:, rr, cc].addcmul_(d, u, value=k).add_(u)
+    return centre + mo.fold_reflect101(gp, x, r)
+
+
+def _backward_out_of_place(
+    x: Tensor, y: Tensor, a: Tensor, weights: tuple[Tensor, ...], options: _Options
+) -> Tensor:
+    """The same without ``out=`` or in-place writes, for ``torch.func`` (``jacrev`` vmaps
+    the backward over the cotangents)."""
+    radius, sigma_color, sigma_space = options
+    r, (H, W) = radius, x.shape[-2:]
+    k = -1.0 / sigma_color**2
+    p = mo.pad_reflect101(x, r)
+    Hp, Wp = p.shape[-2:]
+    centre = a
+    gp = F.pad(torch.zeros_like(a), (r, r, r, r))
+    for _wq, (wf, vf, wb, vb), (rows, cols) in _pairs(p, r, sigma_color, sigma_space, weights):
+        for w, v, (rr, cc) in (
+            (wf, vf, (rows, cols)),
+            (wb, vb, (_mirror(rows, r, H), _mirror(cols, r, W))),
+        ):
+            u = w * a
+            du = (v - x) * (v - y) * u
+            centre = centre - k * du
+            gp = gp + F.pad(k * du + u, (cc.start, Wp - cc.stop, rr.start, Hp - rr.stop))
+    return centre + mo.fold_reflect101(gp, x, r)
 
 
 def _mirror(s: slice, r: int, n: int) -> slice:
@@ -252,7 +298,7 @@ def stage_bilateral(
 
 def bilateral(x: Tensor, radius: int, sigma_color: float, sigma_space: float) -> Tensor:
     """Bilateral filter of ``(B, H, W)`` maps (see the module documentation)."""
-    if torch.is_grad_enabled() and x.requires_grad:
+    if (torch.is_grad_enabled() and x.requires_grad) or transforms_active():
         return _Bilateral.apply(x, radius, sigma_color, sigma_space)[0]
     return _forward(x, radius, sigma_color, sigma_space)[0]
 

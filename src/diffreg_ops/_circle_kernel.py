@@ -17,6 +17,8 @@ from typing import Any, NamedTuple
 import torch
 import torch.nn.functional as F
 
+from ._func import transforms_active
+
 __all__ = [
     "CircleParams",
     "circle_per_sample",
@@ -185,7 +187,7 @@ def _block(
     lim = _LIMITS[cdt]
     g = prm.log_scale
     x = dist[:, rows].to(cdt).clamp(-lim.big, lim.big)
-    u_p, u_n = pos[:, rows].view(torch.uint8), neg[:, rows].view(torch.uint8)
+    u_p, u_n = _as_uint8(pos[:, rows]), _as_uint8(neg[:, rows])
     out = []
     for sign, optimal, margin, u, scales in (
         (1.0, prm.pos_optimal, prm.pos_margin, u_p, pos_scales),
@@ -203,6 +205,16 @@ def _block(
         out.append((logit, wg.mul_(u.to(cdt)) if weights else wg))
     (l_p, wg_p), (l_n, wg_n) = out
     return _Block(l_p, l_n, u_p, u_n, wg_p, wg_n)
+
+
+def _as_uint8(mask: torch.Tensor) -> torch.Tensor:
+    """A bool mask as 0/1 ``uint8``: a free view in eager mode, a cast under
+    ``torch.compile``, where inductor has reduced such views wrongly (``amax`` of a bool
+    mask's ``uint8`` view counting rows without an entry, issue 29); the cast fuses into
+    the compiled kernel, so it costs nothing there."""
+    if torch.compiler.is_compiling():
+        return mask.to(torch.uint8)
+    return mask.view(torch.uint8)
 
 
 def _scalar(value: float, like: torch.Tensor) -> torch.Tensor:
@@ -434,6 +446,12 @@ def circle_per_sample(
         The per-sample loss :math:`(B,)` in the compute dtype (float32 or float64), and
         which samples count :math:`(B,)` bool.
     """
+    if transforms_active():
+        # torch.func (grad, jacrev, jacfwd, vmap, and their compositions): the same loss
+        # in plain autograd ops, which every transform handles; O(MN) memory
+        sp = None if pos_scales is None else pos_scales.detach()
+        sn = None if neg_scales is None else neg_scales.detach()
+        return _circle_per_sample_autograd(dist, pos, neg, sp, sn, prm)
     loss, counted, *_ = _CircleLossFunction.apply(
         dist,
         pos,

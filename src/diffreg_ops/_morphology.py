@@ -104,6 +104,7 @@ class Domain:
         return torch.bitwise_right_shift(x, 32, out=out).sub_(self.above).clamp_(0, 1)
 
 
+@cache
 def float_domain(dtype: torch.dtype, threshold: float) -> Domain:
     # 2^30 > 1 / ulp(0.1) in float32 (ulp = 2^-27); 2^60 for float64 (ulp = 2^-56)
     scale = 2.0**30 if torch.finfo(dtype).bits <= 32 else 2.0**60
@@ -123,6 +124,14 @@ def _sortable32(bits: Tensor) -> Tensor:
     return bits ^ (bits >> 31).bitwise_and_(0x7FFFFFFF)
 
 
+@cache
+def _threshold_code32(dtype: torch.dtype, threshold: float) -> int:
+    """The order code of ``threshold`` rounded to ``dtype``, as ``x > threshold`` sees it
+    (cached: a host-side constant, computed once per dtype)."""
+    t32 = torch.tensor([threshold], dtype=dtype).to(torch.float32)
+    return int(_sortable32(t32.view(torch.int32)).item())
+
+
 class KeyCodec:
     """Encode float maps as int64 keys ``(order code << 32) | (index + 1)`` and decode.
 
@@ -139,10 +148,7 @@ class KeyCodec:
         self.sorted: Tensor | None = None
         if torch.finfo(values.dtype).bits <= 32:
             code = _sortable32(flat.to(torch.float32).view(torch.int32)).to(torch.int64)
-            # the threshold rounded to the tensor's dtype, as ``x > threshold`` sees it
-            t32 = torch.tensor([threshold], dtype=values.dtype).to(torch.float32)
-            c = _sortable32(t32.view(torch.int32))
-            below = above = int(c.item())
+            below = above = _threshold_code32(values.dtype, threshold)
             zero = 0
         else:
             ext = torch.cat([flat, flat.new_zeros(1)])  # the zero padding constant
@@ -201,8 +207,10 @@ class Scratch:
 
     @staticmethod
     def for_band(like: Tensor, slot_elems: int, n_slots: int = 40) -> Scratch | None:
-        """The calling thread's scratch for ``like``'s dtype (``None`` off the CPU)."""
-        if like.device.type != "cpu":
+        """The calling thread's scratch for ``like``'s dtype (``None`` off the CPU, and
+        while ``torch.compile`` traces: the arena's ``id()`` bookkeeping cannot be traced,
+        and the compiled code allocates its own buffers anyway)."""
+        if like.device.type != "cpu" or torch.compiler.is_compiling():
             return None
         cache: dict[torch.dtype, Scratch] = getattr(_ARENAS, "cache", None) or {}
         ws = cache.get(like.dtype)
@@ -387,11 +395,25 @@ def pad_reflect101(x: Tensor, r: int) -> Tensor:
     return x.index_select(-2, rows).index_select(-1, cols)
 
 
+def _fold_dim(g: Tensor, r: int, dim: int, n: int) -> Tensor:
+    """Fold the reflect-101 padding of ``r < n`` cells on each side of ``dim`` back: pad cell
+    ``-k`` came from ``k``, pad cell ``n - 1 + k`` from ``n - 1 - k`` (``k = 1 .. r``)."""
+    mid = g.narrow(dim, r, n)
+    top = g.narrow(dim, 0, r).flip(dim)  # sources 1 .. r
+    bottom = g.narrow(dim, n + r, r).flip(dim)  # sources n - 1 - r .. n - 2
+    zeros = [0, 0] * (g.dim() - 1 - dim)
+    return mid + F.pad(top, [*zeros, 1, n - 1 - r]) + F.pad(bottom, [*zeros, n - 1 - r, 1])
+
+
 def fold_reflect101(gp: Tensor, x: Tensor, r: int) -> Tensor:
-    """Adjoint of :func:`pad_reflect101`: add each padded cell's gradient to its source."""
+    """Adjoint of :func:`pad_reflect101`: add each padded cell's gradient to its source.
+
+    With slices, flips and adds (no scatter): deterministic on CUDA, where
+    ``reflection_pad2d_backward`` raises under ``torch.use_deterministic_algorithms``, and
+    differentiable and vmappable as it is."""
     H, W = x.shape[-2:]
     if r < H and r < W:
-        return torch.ops.aten.reflection_pad2d_backward(gp[:, None], x[:, None], [r] * 4)[:, 0]
+        return _fold_dim(_fold_dim(gp, r, 1, H), r, 2, W)
     rows = torch.tensor([reflect101(i, H) for i in range(-r, H + r)], device=gp.device)
     cols = torch.tensor([reflect101(i, W) for i in range(-r, W + r)], device=gp.device)
     g = gp.new_zeros(gp.shape[0], H, W + 2 * r).index_add_(1, rows, gp)
@@ -414,7 +436,9 @@ class Frame:
         self.B, self.H, self.W, self.pad = B, H, W, max(pad, PAD)
         self.Hp, self.Wp = H + 2 * self.pad, W + 2 * self.pad
         self.lo, self.hi = self.pad, B * self.Hp - self.pad  # output rows of the tall view
-        self.cpu = device.type == "cpu"
+        # compiled code gets one band: inductor fuses the filters, the bands would only
+        # multiply the graph
+        self.cpu = device.type == "cpu" and not torch.compiler.is_compiling()
 
     def new(self, like: Tensor, dtype: torch.dtype | None = None) -> Tensor:
         return torch.empty(

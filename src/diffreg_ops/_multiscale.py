@@ -10,11 +10,12 @@ pixels, the median replicates); masks use ``torch.where``, simpler than exact bl
 
 from __future__ import annotations
 
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import torch
 
 from . import _morphology as mo
+from ._func import fold_vmap
 
 __all__: list[str] = []
 
@@ -103,8 +104,13 @@ def select(
     s4 = torch.where(above(s3), f.median(s3), s3)
     top, _ = _top_mask(above(s4))
     empty = ~above(s4) & top
-    # a fill with nothing to fill changes nothing: skip its dilation
-    s5 = torch.where(empty, f.square(s4, 4), s4) if bool(empty.any()) else s4  # full 9x9
+    # a fill with nothing to fill changes nothing: skip its dilation (on the CPU in eager
+    # mode only: elsewhere the test is a host synchronisation, or a graph break)
+    skip = x.device.type == "cpu" and not torch.compiler.is_compiling()
+    if skip and not bool(empty.any()):
+        s5 = s4
+    else:
+        s5 = torch.where(empty, f.square(s4, 4), s4)  # full 9x9
     valid5 = above(s5)
     top, first = _top_mask(valid5)
     if extrapolate:
@@ -114,7 +120,7 @@ def select(
         s7 = s5
     for _ in range(6):
         empty = dom.mask_below(s7).bool() & top
-        if not bool(empty.any()):
+        if skip and not bool(empty.any()):
             break  # nothing left to fill: the remaining passes change nothing
         s7 = torch.where(empty, f.square(s7, 2), s7)
     median_mask = above(s7) & top
@@ -142,6 +148,10 @@ class _Blur5(torch.autograd.Function):
     @staticmethod
     def backward(ctx: object, g: Tensor) -> tuple[Tensor, None]:
         return mo.blur_adjoint(g, ctx.taps), None  # type: ignore[attr-defined]
+
+    @staticmethod
+    def vmap(info: Any, in_dims: tuple[Any, ...], *args: Any) -> tuple[Any, Any]:
+        return fold_vmap(_Blur5, info, in_dims, *args)
 
 
 def blur5(x: Tensor, taps: tuple[float, float, float]) -> Tensor:

@@ -19,6 +19,10 @@ float64.
 
 from __future__ import annotations
 
+import functools
+from collections.abc import Callable
+from typing import ParamSpec, TypeVar
+
 import torch
 
 from ._checks import (
@@ -50,6 +54,23 @@ __all__ = [
 _EXP_TAYLOR_THETA2 = 1e-4
 _LOG_TAYLOR_SIN2 = 1e-8
 
+_P = ParamSpec("_P")
+_T = TypeVar("_T")
+
+
+def _no_autocast(fn: Callable[_P, _T]) -> Callable[_P, _T]:
+    """Run ``fn`` in its inputs' own dtype under ``torch.autocast``: geometry in bfloat16
+    (3 significant digits) is metres off at 100 m, and autocast would also hand back a
+    rotated point in another dtype than its translation."""
+
+    @functools.wraps(fn)
+    def wrapped(*args: _P.args, **kwargs: _P.kwargs) -> _T:
+        device = next((a.device.type for a in args if isinstance(a, torch.Tensor)), "cpu")
+        with torch.autocast(device, enabled=False):
+            return fn(*args, **kwargs)
+
+    return wrapped
+
 
 def hat(w: torch.Tensor) -> torch.Tensor:
     """Skew-symmetric matrix: ``hat(w) @ x == cross(w, x)``; :math:`(*, 3) \\to (*, 3, 3)`."""
@@ -75,6 +96,7 @@ def _check_rotations(x: object, name: str, last: tuple[int, ...]) -> torch.Tenso
     return x
 
 
+@_no_autocast
 def axis_angle_to_matrix(rvec: torch.Tensor) -> torch.Tensor:
     """Rotation matrices from axis-angle vectors (Rodrigues' formula).
 
@@ -113,6 +135,7 @@ def axis_angle_to_matrix(rvec: torch.Tensor) -> torch.Tensor:
     return eye + a[..., None, None] * W + b[..., None, None] * (W @ W)
 
 
+@_no_autocast
 def matrix_to_axis_angle(R: torch.Tensor) -> torch.Tensor:
     """Axis-angle vectors of rotation matrices (the inverse of :func:`axis_angle_to_matrix`).
 
@@ -175,6 +198,7 @@ def matrix_to_axis_angle(R: torch.Tensor) -> torch.Tensor:
     return torch.where(near_pi[..., None], rvec_p, rvec_g)
 
 
+@_no_autocast
 def rotation_angle_between(R1: torch.Tensor, R2: torch.Tensor) -> torch.Tensor:
     """Angle of the relative rotation ``M = R1ᵀ R2``, in degrees.
 
@@ -215,6 +239,7 @@ def _check_pose(
     check_like(t, "t", ref, ref_name)
 
 
+@_no_autocast
 def transform_points(points: torch.Tensor, R: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
     """Apply a pose: ``R @ x + t`` for every point.
 
@@ -245,6 +270,7 @@ def transform_points(points: torch.Tensor, R: torch.Tensor, t: torch.Tensor) -> 
     return out.reshape(points.shape)
 
 
+@_no_autocast
 def project_points(
     points: torch.Tensor,
     K: torch.Tensor,
@@ -292,6 +318,7 @@ def project_points(
     return uv.reshape(*points.shape[:-1], 2), z.reshape(points.shape[:-1])
 
 
+@_no_autocast
 def pixel_rays(uv: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
     """Rays through pixels: ``K⁻¹ (u, v, 1)``, the camera-frame points at depth 1.
 
@@ -327,6 +354,7 @@ def pixel_rays(uv: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
     return torch.stack([x, y, torch.ones_like(x)], -1)
 
 
+@_no_autocast
 def backproject_pixels(
     uv: torch.Tensor,
     depth: torch.Tensor,
@@ -376,6 +404,7 @@ def backproject_pixels(
     return x
 
 
+@_no_autocast
 def compose_poses(
     R1: torch.Tensor, t1: torch.Tensor, R2: torch.Tensor, t2: torch.Tensor
 ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -407,6 +436,7 @@ def compose_poses(
     return R1 @ R2, (R1 @ t2[..., None])[..., 0] + t1
 
 
+@_no_autocast
 def invert_pose(R: torch.Tensor, t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Invert a pose: ``(Rᵀ, -Rᵀ t)``.
 
@@ -431,6 +461,7 @@ def invert_pose(R: torch.Tensor, t: torch.Tensor) -> tuple[torch.Tensor, torch.T
     return Rt, -(Rt @ t[..., None])[..., 0]
 
 
+@_no_autocast
 def pose_to_matrix(R: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
     """Stack ``(R, t)`` into homogeneous :math:`(B, 4, 4)` matrices ``[[R, t], [0, 1]]``.
 
@@ -449,6 +480,7 @@ def pose_to_matrix(R: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
     return torch.cat([top, bottom], -2)
 
 
+@_no_autocast
 def matrix_to_pose(T: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Split homogeneous :math:`(B, 4, 4)` matrices into ``(R, t)``.
 

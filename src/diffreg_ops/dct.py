@@ -280,9 +280,30 @@ def offset_loss(
         check_like(x, n, points_3d, "points_3d")
     check_pose(R_gt, t_gt, ("R_gt", "t_gt"), dims, points_3d, "points_3d")
     check_intrinsics(K, dims["B"], points_3d, ref_name="points_3d")
-    usable = torch.isfinite(pixel_depth) & (pixel_depth > 0)
     if valid is not None:
         check_bool_mask(valid, "valid", ("B", "M"), dims)
+    # in the inputs' dtype under autocast too: in bfloat16 the residual of a good match
+    # (millimetres of metres) is round-off, its gradient 30 % off
+    with torch.autocast(points_3d.device.type, enabled=False):
+        return _offset_loss(
+            points_3d, offsets, pixels, pixel_depth, K, R_gt, t_gt, mu, valid, reduction
+        )
+
+
+def _offset_loss(
+    points_3d: torch.Tensor,
+    offsets: torch.Tensor,
+    pixels: torch.Tensor,
+    pixel_depth: torch.Tensor,
+    K: torch.Tensor,
+    R_gt: torch.Tensor,
+    t_gt: torch.Tensor,
+    mu: float,
+    valid: torch.Tensor | None,
+    reduction: str,
+) -> torch.Tensor:
+    usable = torch.isfinite(pixel_depth) & (pixel_depth > 0)
+    if valid is not None:
         usable = usable & valid.to(usable.device)
     # sanitise the excluded entries first: a NaN there would poison the gradient
     depth = torch.where(usable, pixel_depth, torch.ones_like(pixel_depth))

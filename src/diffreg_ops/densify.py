@@ -75,6 +75,7 @@ from torch import nn
 from . import _morphology as mo
 from ._bilateral import bilateral, stage_bilateral
 from ._checks import check_choice, check_float, check_shape
+from ._func import fold_vmap, transforms_active
 
 __all__ = [
     "DepthDensifier",
@@ -236,10 +237,14 @@ def _check_options(
 def _check_depth(depth: torch.Tensor) -> None:
     check_shape(depth, "depth", (None, 1, None, None))
     check_float(depth, "depth")
-    if depth.numel():
-        lo, hi = torch.aminmax(depth)
+    if depth.numel() and not transforms_active():  # (a value check cannot be vmapped)
+        lo, hi = torch.aminmax(depth.detach())
         # NaN fails both comparisons, +inf the second, negatives the first
-        if not bool((lo >= 0) & (hi < math.inf)):
+        ok = (lo >= 0) & (hi < math.inf)
+        if torch.compiler.is_compiling():  # checked when the graph runs: no graph break
+            torch._assert_async(ok, "depth: expected finite values >= 0 (0 = no measurement)")
+            return
+        if not bool(ok):  # the one host synchronisation of a call
             raise ValueError(
                 "depth: expected finite values >= 0 (0 = no measurement), "
                 f"got min {lo.item()}, max {hi.item()}"
@@ -346,7 +351,8 @@ def _pipeline(depth: torch.Tensor, opts: _Options, track: bool) -> _Result:
 def _route(g: torch.Tensor, tags: torch.Tensor, depth: torch.Tensor) -> torch.Tensor:
     """Gradient wrt ``depth`` (B, 1, H, W) of the selections ``tags`` (B, H, W) picked, given
     the gradient ``g`` (B, H, W) wrt the selected (inverted) values."""
-    flat = g.new_zeros(g.numel() + 1).index_add_(0, tags.reshape(-1), g.reshape(-1))
+    # out of place, so that torch.func can vmap this backward (jacrev)
+    flat = g.new_zeros(g.numel() + 1).index_add(0, tags.reshape(-1), g.reshape(-1))
     g_inv = flat[1:].view_as(g)  # tag 0: a padding constant
     # measurements (d > 0.1) were inverted: -1; empty pixels are constants: 0
     v0 = mo.exact_mask_above(depth[:, 0].detach(), _THRESHOLD)
@@ -372,6 +378,10 @@ class _Selected(torch.autograd.Function):
     def backward(ctx: Any, g: torch.Tensor, *_: Any) -> tuple[torch.Tensor | None, None]:
         depth, tags = ctx.saved_tensors
         return _route(g, tags, depth), None
+
+    @staticmethod
+    def vmap(info: Any, in_dims: tuple[Any, ...], *args: Any) -> tuple[Any, Any]:
+        return fold_vmap(_Selected, info, in_dims, *args)
 
 
 def _bilateral_fill(depth: torch.Tensor, opts: _Options, track: bool) -> torch.Tensor:
@@ -411,6 +421,10 @@ class _Densify(torch.autograd.Function):
         if ctx.taps is not None:  # blur written where mv == 1
             g = g * (1 - mv) + mo.blur_adjoint(g * mv, ctx.taps)
         return _route(g, tags, depth), None
+
+    @staticmethod
+    def vmap(info: Any, in_dims: tuple[Any, ...], *args: Any) -> tuple[Any, Any]:
+        return fold_vmap(_Densify, info, in_dims, *args)
 
 
 def densify_depth(
@@ -476,7 +490,15 @@ def densify_depth(
     _check_depth(depth)
     if depth.numel() == 0:
         return depth.clone()
-    track = torch.is_grad_enabled() and depth.requires_grad
+    if depth.dtype in (torch.float16, torch.bfloat16):
+        # the blend masks and the blur need float32: in half precision the empty-pixel
+        # test at 0.1 and the inversion at max_depth lose metres
+        options: dict[str, Any] = dict(max_depth=max_depth, preset=preset, blur=blur)
+        options.update(sigma=sigma, extrapolate=extrapolate, kernel=kernel)
+        options.update(sigma_color=sigma_color, sigma_space=sigma_space)
+        return densify_depth(depth.float(), **options).to(depth.dtype)
+    # under torch.func the Functions run (their vmap rules fold the vmapped dimension)
+    track = (torch.is_grad_enabled() and depth.requires_grad) or transforms_active()
     if opts.blur == "bilateral":
         return _bilateral_fill(depth, opts, track)
     if track:

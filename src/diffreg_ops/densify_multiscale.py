@@ -17,6 +17,7 @@ from . import _morphology as mo
 from . import _multiscale as ms
 from ._bilateral import bilateral
 from ._checks import check_choice
+from ._func import fold_vmap, transforms_active
 from .densify import (
     _BILATERAL_RADIUS,
     _THRESHOLD,
@@ -110,6 +111,10 @@ class _MultiscaleSelected(torch.autograd.Function):
         depth, tags = ctx.saved_tensors
         return _route(g, tags, depth), None
 
+    @staticmethod
+    def vmap(info: Any, in_dims: tuple[Any, ...], *args: Any) -> tuple[Any, Any]:
+        return fold_vmap(_MultiscaleSelected, info, in_dims, *args)
+
 
 def densify_depth_multiscale(
     depth: torch.Tensor,
@@ -196,7 +201,10 @@ def densify_depth_multiscale(
     _check_depth(depth)
     if depth.numel() == 0:
         return depth.clone()
-    if torch.is_grad_enabled() and depth.requires_grad:
+    if depth.dtype in (torch.float16, torch.bfloat16):  # computed in float32, as densify_depth
+        options: dict[str, Any] = dict(zip(_MultiscaleOptions._fields, opts, strict=True))
+        return densify_depth_multiscale(depth.float(), **options).to(depth.dtype)
+    if (torch.is_grad_enabled() and depth.requires_grad) or transforms_active():
         v, _, median_mask, top = _MultiscaleSelected.apply(depth, opts)
     else:
         v, _, median_mask, top = _multiscale_select(depth, opts, track=False)

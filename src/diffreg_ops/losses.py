@@ -245,7 +245,9 @@ def _feature_distance(
 ) -> torch.Tensor:
     """``2 - 2 cos`` (squared) or ``sqrt(2 - 2 cos + eps)`` of L2-normalised features."""
     a, b = _unit_features(feats_a), _unit_features(feats_b)
-    sq = (2.0 - 2.0 * (a @ b.transpose(-1, -2))).clamp_min(0.0)
+    # not in autocast's bfloat16: 3 digits of cos would move the logits by ~0.1
+    with torch.autocast(a.device.type, enabled=False):
+        sq = (2.0 - 2.0 * (a @ b.transpose(-1, -2))).clamp_min(0.0)
     return sq if squared else torch.sqrt(sq + eps)
 
 

@@ -55,6 +55,7 @@ from ._checks import (
     check_like,
     check_shape,
 )
+from ._func import first_order_only, fold_vmap
 from .densify import DepthDensifier, densify_depth
 
 __all__ = ["DepthRenderer", "project_depth", "render_depth"]
@@ -153,9 +154,15 @@ def _zbuffer(
     near: float,
     far: float,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Depth maps ``(B, 1, H, W)`` and the winning point of each pixel (``B N`` if none)."""
+    """Depth maps ``(B, 1, H, W)`` in ``points``' dtype and the winning point of each pixel
+    ``(B, H W)`` (its index in the sample, ``N`` if none)."""
     B, N = points.shape[:2]
     n_pix, n_pts = B * H * W, B * N
+    # pixel positions in float32 at least: in bfloat16 (8 bits of mantissa) or float16 the
+    # rounded columns and rows, and the flat pixel index, are wrong beyond 256 / 2048
+    out_dtype = points.dtype
+    cdt = torch.float64 if out_dtype == torch.float64 else torch.float32
+    points, R, t, K = (v.to(cdt) for v in (points, R, t, K))
     # One matmul gives z and the rounded pixel's numerators: (a, b, z) = S K (R p + t),
     # S shifting by half a pixel, so that col = floor(a / z) (K's last row is (0, 0, 1)).
     shift = torch.tensor([[1.0, 0.0, 0.5], [0.0, 1.0, 0.5], [0.0, 0.0, 1.0]], dtype=R.dtype)
@@ -173,7 +180,10 @@ def _zbuffer(
     base = (torch.arange(B, device=z.device, dtype=ftype) * (H * W)).view(B, 1)
     pixf = rowc.to(ftype).mul_(W).add_(colc).add_(base)
     # invalid points go to a dummy pixel: (pix - dummy) ok + dummy, exact in integers
-    pixf.nan_to_num_(0.0, 0.0, 0.0).sub_(n_pix).mul_(ok.view(torch.uint8)).add_(n_pix)
+    # (ok as uint8: a free view in eager; a cast under torch.compile, whose inductor has
+    # reduced uint8 views of bool masks wrongly, see _circle_kernel)
+    ok8 = ok.to(torch.uint8) if torch.compiler.is_compiling() else ok.view(torch.uint8)
+    pixf.nan_to_num_(0.0, 0.0, 0.0).sub_(n_pix).mul_(ok8).add_(n_pix)
     pix = pixf.reshape(-1).to(torch.int64)
     zf = z.reshape(-1)
     if z.element_size() <= 4 and n_pts < 2**31 - 1:
@@ -201,11 +211,20 @@ def _zbuffer(
         cand = torch.where(key == best[pix], ids64, n_pts)
         win = torch.full_like(best, n_pts).scatter_reduce_(0, pix, cand, "amin")[:n_pix]
         depth = torch.cat([zf, zf.new_zeros(1)]).index_select(0, win)
-    return depth.view(B, 1, H, W), win
+    # each sample's own point index, N where no point lands: batch-first, like the map
+    first = (torch.arange(B, device=z.device) * N).view(B, 1)
+    win = win.view(B, H * W)
+    win = torch.where(win == n_pts, N, win - first)
+    return depth.view(B, 1, H, W).to(out_dtype), win
 
 
 class _ZBuffer(torch.autograd.Function):
-    """Hard z-buffer; the gradient of a pixel goes to its winner's depth ``z``."""
+    """Hard z-buffer; the gradient of a pixel goes to its winner's depth ``z``.
+
+    The backward is written in differentiable torch ops, out of place: the second
+    derivatives are exact (``z = R_2 p + t_2`` of the fixed winners) and ``torch.func``
+    can vmap it (``jacrev``). ``vmap`` folds the vmapped dimension into the batch.
+    """
 
     @staticmethod
     def forward(
@@ -218,7 +237,9 @@ class _ZBuffer(torch.autograd.Function):
         near: float,
         far: float,
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        return _zbuffer(points, R, t, K, H, W, near, far)
+        # autocast would run the projection's matmuls in half precision (wrong pixels)
+        with torch.autocast(points.device.type, enabled=False):
+            return _zbuffer(points, R, t, K, H, W, near, far)
 
     @staticmethod
     def setup_context(ctx: Any, inputs: tuple[Any, ...], output: Any) -> None:
@@ -231,18 +252,22 @@ class _ZBuffer(torch.autograd.Function):
     def backward(ctx: Any, g: torch.Tensor, *_: Any) -> tuple[torch.Tensor | None, ...]:
         points, R, win = ctx.saved_tensors
         B, N = points.shape[:2]
-        # a point wins at most one pixel (empty pixels all hit the dropped dummy slot)
-        gz = g.new_zeros(B * N + 1).scatter_add_(0, win, g.reshape(-1))[:-1].view(B, N)
+        # a point wins at most one pixel (empty pixels all hit the dropped slot N)
+        gz = torch.zeros(B, N + 1, dtype=g.dtype, device=g.device)
+        gz = gz.scatter_add(1, win, g.reshape(B, -1))[:, :N].to(points.dtype)
         gp = gR = gt = None
         if ctx.needs_input_grad[0]:  # z = R[2] . p + t[2]
-            gp = torch.bmm(gz[..., None], R[:, 2:3, :])  # an outer product per sample
+            gp = gz[..., None] * R[:, 2:3, :]  # an outer product per sample
         if ctx.needs_input_grad[1]:
-            gR = torch.zeros_like(R)
-            gR[:, 2, :] = (gz[:, None, :] @ points)[:, 0]
+            row = (gz[:, None, :] @ points).to(R.dtype)  # (B, 1, 3)
+            gR = torch.cat([torch.zeros_like(R[:, :2]), row], 1)
         if ctx.needs_input_grad[2]:
-            gt = gz.new_zeros(B, 3)
-            gt[:, 2] = gz.sum(1)
+            gt = F.pad(gz.sum(1, keepdim=True), (2, 0))
         return gp, gR, gt, None, None, None, None, None
+
+    @staticmethod
+    def vmap(info: Any, in_dims: tuple[Any, ...], *args: Any) -> tuple[Any, Any]:
+        return fold_vmap(_ZBuffer, info, in_dims, *args)
 
 
 def _image_gradient(D: torch.Tensor, valid: torch.Tensor, dim: int) -> torch.Tensor:
@@ -281,8 +306,8 @@ class _PoseWarp(torch.autograd.Function):
 
     @staticmethod
     def setup_context(ctx: Any, inputs: tuple[Any, ...], output: Any) -> None:
-        dense, _, _, K = inputs
-        ctx.save_for_backward(dense, K)
+        dense, dR, dt, K = inputs
+        ctx.save_for_backward(dense, K, dR, dt)
 
     @staticmethod
     def backward(
@@ -296,7 +321,7 @@ class _PoseWarp(torch.autograd.Function):
         * ``dL/d dt = e_z sum g - sum g c / D``;
         * ``dL/d dR = e_z (sum g X)^T + sum g X a^T``, and ``X a^T = r c^T`` (D cancels).
         """
-        dense, K = ctx.saved_tensors
+        dense, K, dR, dt = ctx.saved_tensors
         B, _, H, W = dense.shape
         D = dense[:, 0]
         valid = (D > 0).to(D.dtype)
@@ -307,13 +332,21 @@ class _PoseWarp(torch.autograd.Function):
         v = torch.arange(H, dtype=D.dtype, device=D.device).view(1, H, 1) - cy  # (B, H, 1)
         ry = v / fy
         gv = g[:, 0] * valid
-        gc = [gv * (fx * Du), gv * (s * Du + fy * Dv), (Du * u + Dv * v).mul_(gv).neg_()]
+        gc = [gv * (fx * Du), gv * (s * Du + fy * Dv), -(Du * u + Dv * v) * gv]
         grad_dR = torch.stack([_weighted_sums(q, u, ry, K) for q in gc], -1)  # sum g r c^T
         grad_dR[:, 2, :] += _weighted_sums(gv * D, u, ry, K)  # e_z (sum g X)^T
         inv_d = valid / D.clamp_min(torch.finfo(D.dtype).tiny)
         grad_dt = -torch.stack([(q * inv_d).sum((1, 2)) for q in gc], -1)
         grad_dt[:, 2] += gv.sum((1, 2))
-        return (g if ctx.needs_input_grad[0] else None), grad_dR, grad_dt, None
+        # the warp is a first-order model: it has no second derivative to give
+        out_dR, out_dt = first_order_only(
+            (grad_dR, grad_dt), "render_depth (gradient='warp')", dense, dR, dt
+        )
+        return (g if ctx.needs_input_grad[0] else None), out_dR, out_dt, None
+
+    @staticmethod
+    def vmap(info: Any, in_dims: tuple[Any, ...], *args: Any) -> tuple[Any, Any]:
+        return fold_vmap(_PoseWarp, info, in_dims, *args)
 
 
 _DENSIFY_KEYS = (
@@ -406,8 +439,9 @@ def render_depth(
     dense = densify_depth(sparse, **opts)
     if not (torch.is_grad_enabled() and (R.requires_grad or t.requires_grad)):
         return dense
-    dR = R @ R0.transpose(-1, -2)
-    dt = t - (dR @ t0[..., None])[..., 0]
+    with torch.autocast(R.device.type, enabled=False):
+        dR = R @ R0.transpose(-1, -2)
+        dt = t - (dR @ t0[..., None])[..., 0]
     return _PoseWarp.apply(dense, dR, dt, Kb)
 
 
