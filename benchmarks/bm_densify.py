@@ -1,6 +1,6 @@
 """IP-Basic densification: ours vs OpenCV vs a kornia composition, per mode.
 
-python benchmarks/bm_densify.py [--quick] [--modes-only] [--json out.json]
+python benchmarks/bm_densify.py [--quick] [--modes-only | --compiled] [--json out.json]
 
 Two tables. The first (``freereg``) is described below. The second times every mode at
 375x1242 (KITTI) and 480x640, B=1: ``freereg`` (``fill_in_fast``, 7x7 diamond, Gaussian,
@@ -250,7 +250,51 @@ def bench_case(H: int, W: int, B: int, min_run_time: float) -> tuple[list[Row], 
     return fwd, fb
 
 
+def bench_compiled(H: int, W: int, B: int, min_run_time: float) -> list[Row]:
+    """``freereg`` forward under ``no_grad``: eager, ``torch.compile`` (inductor, after
+    its first call; the ``compile s`` column is that call) and OpenCV."""
+    import time
+
+    case = f"fwd {H}x{W} B={B}"
+    d = sparse_maps(B, H, W)
+    dn = d.numpy()
+    ref = np.stack([fill_fast_ref(dn[b, 0]) for b in range(B)])
+
+    def eager() -> torch.Tensor:
+        with torch.no_grad():
+            return dro.densify_depth(d)
+
+    compiled_fn = torch.compile(dro.densify_depth)
+
+    def compiled() -> torch.Tensor:
+        with torch.no_grad():
+            return compiled_fn(d)
+
+    t0 = time.perf_counter()
+    first = compiled()
+    compile_s = time.perf_counter() - t0
+    return [
+        measure(eager, case, "ours", min_run_time, **_accuracy(eager(), ref)),
+        measure(
+            compiled,
+            case,
+            "ours compiled",
+            min_run_time,
+            **_accuracy(first, ref),
+            **{"compile s": round(compile_s, 1)},
+        ),
+        measure(lambda: [fill_fast_ref(dn[b, 0]) for b in range(B)], case, "opencv", min_run_time),
+    ]
+
+
 def main() -> None:
+    if "--compiled" in sys.argv:
+        sys.argv.remove("--compiled")
+        args = parse_args(__doc__ or "")
+        cv2.setNumThreads(1)
+        rows = [row for B in (1, 8) for row in bench_compiled(120, 160, B, args.min_run_time)]
+        report("densify_depth (freereg) forward, eager vs compiled, float32", rows, args)
+        return
     modes_only = "--modes-only" in sys.argv
     if modes_only:
         sys.argv.remove("--modes-only")

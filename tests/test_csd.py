@@ -86,7 +86,7 @@ def test_inject_gradient_is_differentiable_once() -> None:
     loss = dro.inject_gradient(x, torch.ones(3))
     (gx,) = torch.autograd.grad(loss, x, grad_outputs=upstream, create_graph=True)
     torch.testing.assert_close(gx.detach(), torch.full((3,), 2.0))
-    with pytest.raises(RuntimeError, match="differentiate twice"):
+    with pytest.raises(RuntimeError, match="double backward through inject_gradient"):
         gx.sum().backward()
 
 

@@ -461,3 +461,58 @@ def test_reflect_fold_equals_the_padding_adjoint(H: int, W: int, r: int) -> None
     g = torch.randn(2, H + 2 * r, W + 2 * r, dtype=F64)
     ref = _ATEN.reflection_pad2d_backward(g[:, None], x[:, None], [r] * 4)[:, 0]
     torch.testing.assert_close(mo.fold_reflect101(g, x, r), ref, rtol=1e-15, atol=1e-15)
+
+
+def test_area_resize_is_the_adaptive_average() -> None:
+    from diffreg_ops.csd import _resize
+
+    x = torch.randn(2, 3, 16, 24, dtype=F64)
+    ref = torch.nn.functional.adaptive_avg_pool2d(x, (2, 3))
+    torch.testing.assert_close(_resize(x, (2, 3)), ref, rtol=1e-15, atol=1e-15)
+
+
+# ---------------------------------------------------------------- score distillation
+
+
+def _csd_problem() -> tuple[Any, ...]:
+    g = torch.Generator().manual_seed(6)
+    latents = torch.randn(2, 4, 6, 5, generator=g, dtype=F64)
+    depth = 1 + 4 * torch.rand(2, 1, 6, 5, generator=g, dtype=F64)
+    ab = torch.linspace(0.99, 0.01, 1000, dtype=F64)
+    w = torch.randn(4, 3, generator=g, dtype=F64)
+
+    def prior(z_t, t, control):  # differentiable in the control image, attention-free
+        return torch.tanh(z_t + torch.einsum("cd,bdhw->bchw", w, control))
+
+    return latents, depth, prior, ab
+
+
+def _csd(depth: torch.Tensor, jacobian: str = "skip") -> torch.Tensor:
+    latents, _, prior, ab = _csd_problem()
+    gen = torch.Generator().manual_seed(7)
+    return dro.control_side_score_distillation(
+        latents, depth, prior, ab, generator=gen, depth_to_control=_control, jacobian=jacobian
+    ).loss
+
+
+def _control(depth: torch.Tensor) -> torch.Tensor:
+    return dro.depth_control_image(depth)
+
+
+def test_csd_under_torch_func() -> None:
+    depth = _csd_problem()[1]
+    torch.testing.assert_close(grad(_csd)(depth), torch.func.vjp(_csd, depth)[1](torch.ones(()))[0])
+    d = depth.clone().requires_grad_(True)
+    _csd(d).backward()
+    torch.testing.assert_close(grad(_csd)(depth), d.grad)
+    with pytest.raises(RuntimeError, match='jacobian="full" does not run under torch.func'):
+        grad(lambda d: _csd(d, "full"))(depth)
+
+
+@heavy_compile
+@pytest.mark.parametrize("jacobian", ["skip", "full"])
+def test_compiled_csd_equals_eager(jacobian: str) -> None:
+    fn = _value_and_grad(lambda d: _csd(d, jacobian), 0)
+    depth = _csd_problem()[1]
+    for c, e in zip(torch.compile(fn)(depth), fn(depth), strict=True):
+        assert _rel(c, e) < 1e-6

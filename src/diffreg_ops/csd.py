@@ -27,7 +27,7 @@ from typing import Literal, NamedTuple, get_args
 
 import torch
 import torch.nn.functional as F
-from torch.autograd.function import FunctionCtx, once_differentiable
+from torch.autograd.function import FunctionCtx
 
 from ._checks import (
     ShapeError,
@@ -37,6 +37,7 @@ from ._checks import (
     check_like,
     check_shape,
 )
+from ._func import first_order_only, transforms_active
 
 __all__ = [
     "CSDOutput",
@@ -77,13 +78,17 @@ class _InjectGradient(torch.autograd.Function):
         _, grad = inputs
         ctx.save_for_backward(grad)
 
+    # forward and backward are plain torch ops: torch.func derives the vmap rule
+    generate_vmap_rule = True
+
     @staticmethod
-    @once_differentiable
-    def backward(ctx: FunctionCtx, upstream: torch.Tensor) -> tuple[torch.Tensor, None]:
+    def backward(ctx: FunctionCtx, upstream: torch.Tensor) -> tuple[torch.Tensor | None, None]:
         # The injected gradient is a constant (the score's Jacobian is skipped on purpose),
-        # so there is no second derivative to provide.
+        # so there is no second derivative to provide: differentiating it raises, naming
+        # the layer.
         (grad,) = ctx.saved_tensors  # type: ignore[attr-defined]
-        return upstream * grad, None
+        (out,) = first_order_only((upstream * grad,), "inject_gradient (score distillation)")
+        return out, None
 
 
 def inject_gradient(x: torch.Tensor, grad: torch.Tensor) -> torch.Tensor:
@@ -95,7 +100,7 @@ def inject_gradient(x: torch.Tensor, grad: torch.Tensor) -> torch.Tensor:
     gradient is multiplied in). The value is ``0.5 * ||grad||²`` (that of the surrogate
     ``0.5 * ||x - sg(x - grad)||²``), independent of ``x``; it is only for logging.
     ``grad`` itself receives no gradient (it is treated as a constant), and the loss is
-    differentiable once (``@once_differentiable``).
+    differentiable once: a second derivative raises an error that names it.
 
     Args:
         x: :math:`(*)` the tensor that receives the gradient.
@@ -132,6 +137,11 @@ def _resize(x: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
     H, W = x.shape[-2:]
     if (H, W) == tuple(size):
         return x
+    if H % size[0] == 0 and W % size[1] == 0:
+        # the same area average as a reshape-mean: its backward is deterministic on CUDA,
+        # where adaptive_avg_pool2d's raises under torch.use_deterministic_algorithms
+        h, w = size
+        return x.reshape(*x.shape[:-2], h, H // h, w, W // w).mean((-3, -1))
     if H >= size[0] and W >= size[1]:
         return F.adaptive_avg_pool2d(x, size)
     return F.interpolate(x, size=size, mode="bilinear", align_corners=False)
@@ -377,7 +387,14 @@ def control_side_score_distillation(
     abv = ab.view(B, 1, 1, 1)
     z_t = abv.sqrt() * z + (1.0 - abv).sqrt() * eps
     full = jacobian == "full"
-    d_in = depth.detach().requires_grad_(full)
+    if full and transforms_active():
+        raise RuntimeError(
+            'jacobian="full" does not run under torch.func transforms: it takes '
+            "torch.autograd.grad through the prior inside (use it in eager or compiled code)"
+        )
+    d_in = depth.detach()
+    if full:  # (requires_grad_ only here: torch.func refuses it on its wrapped tensors)
+        d_in.requires_grad_(True)
     with torch.set_grad_enabled(full):
         if depth_to_control is None:
             scale = int(getattr(noise_predictor, "control_scale_factor", _DEFAULT_CONTROL_SCALE))
