@@ -24,6 +24,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from .._checks import check_shape
 from ..camera import backproject_pixels
 from ..csd import ControlSideScoreDistillation
 from ..dct import DeformableCorrespondenceTuning
@@ -348,6 +349,7 @@ class ReferenceModel(nn.Module):
         R_gt: torch.Tensor,
         t_gt: torch.Tensor,
         generator: torch.Generator | None = None,
+        depth_gt: torch.Tensor | None = None,
     ) -> ModelOutput:
         """Training losses of a batch.
 
@@ -355,11 +357,15 @@ class ReferenceModel(nn.Module):
             image: :math:`(B, 3, H, W)` RGB in ``[0, 1]``.
             points: :math:`(B, N, 3)` clouds (all real points).
             K: :math:`(B, 3, 3)` intrinsics.
-            depth: :math:`(B, 1, H, W)` depth of the image, 0 where missing: supervision,
-                and with ``image_input = "rgbd"`` also an input.
+            depth: :math:`(B, 1, H, W)` the sensor's depth of the image, 0 where missing:
+                with ``image_input = "rgbd"`` an input; the supervision too where
+                ``depth_gt`` is ``None``.
             R_gt: :math:`(B, 3, 3)` ground-truth rotation.
             t_gt: :math:`(B, 3)` ground-truth translation.
             generator: random draws of RANSAC and CSD.
+            depth_gt: :math:`(B, 1, H, W)` the clean depth that every supervision target
+                is computed from (patch overlaps, fine, sub-pixel and offset losses, the
+                stand-in CSD prior's ground-truth latents; ``None``: ``depth``).
 
         Returns:
             :class:`ModelOutput`.
@@ -369,11 +375,14 @@ class ReferenceModel(nn.Module):
         """
         cfg = self.config
         b = image.shape[0]
+        if depth_gt is not None:
+            check_shape(depth_gt, "depth_gt", tuple(depth.shape))
+        truth = depth if depth_gt is None else depth_gt  # the supervision's depth
         e = self.encode(image, points, K, depth, generator)
         gt = patch_overlaps(
             points,
             e.groups,
-            depth,
+            truth,
             K,
             R_gt,
             t_gt,
@@ -400,7 +409,7 @@ class ReferenceModel(nn.Module):
         corr, pixel_sets, point_sets = self._correspondences(
             e, patch_idx, node_idx, torch.gather(scores, 1, top)
         )
-        fine_depth = depth[:, 0, :: ImageEncoder.stride, :: ImageEncoder.stride].reshape(b, -1)
+        fine_depth = truth[:, 0, :: ImageEncoder.stride, :: ImageEncoder.stride].reshape(b, -1)
         kp, s, g = pixel_sets.shape[1], pixel_sets.shape[2], point_sets.shape[2]
         c = e.fine_2d.shape[-1]
         rep = lambda x: x.repeat_interleave(kp, dim=0)
@@ -467,7 +476,7 @@ class ReferenceModel(nn.Module):
             x, offset = gather(points, corr.point_idx), zero
         csd, converged = zero, image.new_ones(())
         if cfg.gamma > 0:
-            csd, converged = self._csd_term(image, points, K, depth, x, corr, corr_valid, generator)
+            csd, converged = self._csd_term(image, points, K, truth, x, corr, corr_valid, generator)
         loss = (
             cfg.alpha * (coarse + fine)
             + cfg.beta * offset
