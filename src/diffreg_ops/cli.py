@@ -73,7 +73,16 @@ def _make_data(args: argparse.Namespace) -> int:
         "max_gap": args.max_gap,
         "min_overlap": args.min_overlap,
         "voxel_size": args.voxel_size,
-        "noise": SensorNoise(args.depth_noise, args.drop_rate, args.image_noise),
+        "noise": SensorNoise(
+            depth_std=args.depth_noise,
+            drop_rate=args.drop_rate,
+            image_std=args.image_noise,
+            hole_blobs=args.hole_blobs,
+            blob_size=args.blob_size,
+            edge_holes=args.edge_holes,
+            edge_jump=args.edge_jump,
+            shadow_baseline=args.shadow_baseline,
+        ),
         "cloud_frame": args.cloud_frame,
         "backend": args.backend,
     }
@@ -239,9 +248,52 @@ def build_parser() -> argparse.ArgumentParser:
     make.add_argument("--cloud-frames", type=int, default=5, help="depth frames per cloud")
     make.add_argument("--max-gap", type=int, default=12, help="frames between cloud and image")
     make.add_argument("--voxel-size", type=float, default=0.025, help="metres (default 0.025)")
-    make.add_argument("--depth-noise", type=float, default=0.0, help="depth std at 1 m (m)")
-    make.add_argument("--drop-rate", type=float, default=0.0, help="dropped depth pixels")
-    make.add_argument("--image-noise", type=float, default=0.0, help="image noise std")
+    # the sensor model (diffreg_ops.data.SensorNoise), all off by default; the clean depth
+    # is stored beside the sensor's (depth_gt_<k>.png) whenever the depth is changed
+    make.add_argument(
+        "--depth-noise",
+        type=float,
+        default=0.0,
+        help="depth noise std at 1 m in metres, growing as z^2 (Kinect v1: 0.0015-0.0025; "
+        "default 0)",
+    )
+    make.add_argument(
+        "--drop-rate", type=float, default=0.0, help="fraction of isolated lost pixels (default 0)"
+    )
+    make.add_argument(
+        "--image-noise", type=float, default=0.0, help="image noise std in [0, 1] (default 0)"
+    )
+    make.add_argument(
+        "--hole-blobs",
+        type=float,
+        default=0.0,
+        help="expected fraction of pixels lost in blob-shaped holes (default 0)",
+    )
+    make.add_argument(
+        "--blob-size",
+        type=float,
+        default=0.03,
+        help="the blobs' scale as a fraction of the image width (default 0.03)",
+    )
+    make.add_argument(
+        "--edge-holes",
+        type=int,
+        default=0,
+        help="pixels lost on each side of a depth edge (default 0)",
+    )
+    make.add_argument(
+        "--edge-jump",
+        type=float,
+        default=0.05,
+        help="relative depth jump between neighbours that makes an edge (default 0.05)",
+    )
+    make.add_argument(
+        "--shadow-baseline",
+        type=float,
+        default=0.0,
+        help="metres from the camera to a projector on its right; pixels in its shadow are "
+        "lost (Kinect v1: 0.075; default 0)",
+    )
     make.add_argument("--cloud-frame", choices=("camera", "world"), default="camera")
     make.add_argument("--backend", choices=("auto", "embree", "triangle"), default="auto")
     make.add_argument("--no-progress", action="store_true", help="no progress bar")

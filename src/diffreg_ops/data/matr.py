@@ -7,10 +7,14 @@ The layout (as 2D3D-MATR's preprocessing writes it; ``root`` is the dataset fold
     root/data/<image_file>               8-bit colour PNG
     root/data/<depth_file>               uint16 PNG in millimetres (0 or 65535: invalid)
     root/data/<cloud_file>               (N, 3) float .npy, the cloud in its own frame
+    root/data/<depth_gt_file>            optional: the clean depth, as <depth_file>
 
 Each metadata dict has ``scene_name``, ``image_file``, ``depth_file``, ``cloud_file``
 (paths relative to ``root/data``), ``overlap`` and ``cloud_to_image`` (a 4x4 matrix ``T``
-with ``x_cam = T[:3, :3] p + T[:3, 3]``). 7-Scenes' colour camera has a focal length of
+with ``x_cam = T[:3, :3] p + T[:3, 3]``). Our extension: ``depth_gt_file``, the clean depth
+of a generator (``make-data`` with sensor noise), which supervision and metrics use in
+place of the sensor's ``depth_file``; real data has none, and its one depth map serves
+both (as in 2D3D-MATR). 7-Scenes' colour camera has a focal length of
 525 px while its depth camera, whose intrinsics ``camera-intrinsics.txt`` holds, has 585 px;
 the colour image is therefore magnified by 585/525 about its centre (keeping its size) to
 line up with the depth map and the intrinsics (``image_scale``).
@@ -120,6 +124,10 @@ def _zoom_about_centre(image: torch.Tensor, scale: float) -> torch.Tensor:
 
 class MatrDataset(torch.utils.data.Dataset[Sample]):
     """A dataset over the 2D3D-MATR layout (7-Scenes, RGB-D Scenes V2, or ``make-data``).
+
+    A sample's ``depth_gt`` is the entry's clean depth (``depth_gt_file``, written by
+    ``make-data`` with sensor noise) where it has one, and otherwise ``depth`` itself: on
+    real data the one depth map is both the input and the ground truth.
 
     Args:
         root: the dataset folder (holding ``metadata/`` and ``data/``).
@@ -239,6 +247,21 @@ class MatrDataset(torch.utils.data.Dataset[Sample]):
                 f"image file {image_path} is {image_u8.shape[1]}x{image_u8.shape[0]} but depth "
                 f"file {depth_path} is {depth_raw.shape[1]}x{depth_raw.shape[0]}"
             )
+        depth_gt_raw = depth_raw
+        if "depth_gt_file" in e:
+            if not isinstance(e["depth_gt_file"], str):
+                raise DataFormatError(
+                    f"metadata file {self.metadata_file}: entry {i}: depth_gt_file must be a "
+                    f"string, got {e['depth_gt_file']!r}"
+                )
+            gt_path = self._path(i, "depth_gt_file")
+            depth_gt_raw = read_depth_png(gt_path)
+            if depth_gt_raw.shape != depth_raw.shape:
+                raise DataFormatError(
+                    f"depth_gt file {gt_path} is {depth_gt_raw.shape[1]}x"
+                    f"{depth_gt_raw.shape[0]} but depth file {depth_path} is "
+                    f"{depth_raw.shape[1]}x{depth_raw.shape[0]}"
+                )
         pts = _read_cloud(self._path(i, "cloud_file"))
         if self.max_points is not None and len(pts) > self.max_points:
             g = torch.Generator().manual_seed(int(self.seed) * 1_000_003 + i)
@@ -250,9 +273,14 @@ class MatrDataset(torch.utils.data.Dataset[Sample]):
             image = _zoom_about_centre(image, scale)
         T = e["cloud_to_image"]
         dt = self.dtype
+        depth = depth_to_tensor(depth_raw, self.depth_scale, dt)
+        if depth_gt_raw is not depth_raw:
+            depth_gt = depth_to_tensor(depth_gt_raw, self.depth_scale, dt)
+        else:
+            depth_gt = depth  # real data: the one depth map serves both
         return Sample(
             image=image.to(dt),
-            depth=depth_to_tensor(depth_raw, self.depth_scale, dt),
+            depth=depth,
             points=torch.from_numpy(np.ascontiguousarray(pts)).to(dt),
             K=torch.from_numpy(K).to(dt),
             R=torch.from_numpy(np.ascontiguousarray(T[:3, :3])).to(dt),
@@ -260,6 +288,7 @@ class MatrDataset(torch.utils.data.Dataset[Sample]):
             overlap=float(e["overlap"]),
             scene=scene,
             name=e["image_file"],
+            depth_gt=depth_gt,
         )
 
 
@@ -283,8 +312,10 @@ def write_matr_dataset(
     """Write samples in the 2D3D-MATR layout, readable by :class:`MatrDataset`.
 
     Per sample ``k`` of a scene: ``data/<scene>/<sequence>/color_<k>.png`` (8-bit),
-    ``depth_<k>.png`` (uint16 mm) and ``cloud_<k>.npy`` (float32 if the points are
-    float32); ``data/<scene>/camera-intrinsics.txt`` once per scene; then
+    ``depth_<k>.png`` (uint16 mm, the sensor's depth), ``depth_gt_<k>.png`` (the clean
+    depth, written, and named by the entry's ``depth_gt_file``, only where the sample's
+    ``depth_gt`` differs from its ``depth``) and ``cloud_<k>.npy`` (float32 if the points
+    are float32); ``data/<scene>/camera-intrinsics.txt`` once per scene; then
     ``metadata/<split>.pkl`` (plain dicts and numpy arrays, pickle protocol 4) and its
     JSON form (:func:`convert_metadata`). Images that are multiples of 1/255 and depths that
     are multiples of 1 mm (as the synthetic generator makes them) are stored exactly, so the
@@ -348,16 +379,19 @@ def write_matr_dataset(
         pts = s.points.detach().cpu().numpy()
         np.save(data_dir / rel / f"cloud_{k:06d}.npy", pts, allow_pickle=False)
         T = pose_to_matrix(s.R.detach().cpu()[None].double(), s.t.detach().cpu()[None].double())
-        entries.append(
-            {
-                "scene_name": scene,
-                "image_file": f"{rel}/color_{k:06d}.png",
-                "depth_file": f"{rel}/depth_{k:06d}.png",
-                "cloud_file": f"{rel}/cloud_{k:06d}.npy",
-                "overlap": float(s.overlap),
-                "cloud_to_image": T[0].numpy(),
-            }
-        )
+        entry = {
+            "scene_name": scene,
+            "image_file": f"{rel}/color_{k:06d}.png",
+            "depth_file": f"{rel}/depth_{k:06d}.png",
+            "cloud_file": f"{rel}/cloud_{k:06d}.npy",
+            "overlap": float(s.overlap),
+            "cloud_to_image": T[0].numpy(),
+        }
+        if s.depth_gt is not None and not torch.equal(s.depth_gt, s.depth):
+            gt = _quantise(s.depth_gt, 1000.0, 65535, f"samples[{n}].depth_gt").astype(np.uint16)
+            write_depth_png(data_dir / rel / f"depth_gt_{k:06d}.png", gt[0])
+            entry["depth_gt_file"] = f"{rel}/depth_gt_{k:06d}.png"
+        entries.append(entry)
     meta_dir.mkdir(parents=True, exist_ok=True)
     pkl = meta_dir / f"{split}.pkl"
     pkl.write_bytes(pickle.dumps(entries, protocol=4))

@@ -10,7 +10,10 @@ texture times Lambert shading from two ceiling lights (:mod:`~diffreg_ops.data._
 Images are quantised to 8 bits and depth to millimetres, as a sensor and the on-disk layout
 (:mod:`diffreg_ops.data.matr`) do, so a sample written and read back is bit for bit the
 same. Sensor noise (:class:`SensorNoise`): depth noise growing with the square of the
-depth, dropped pixels, image noise; each is drawn from a stream seeded by the caller.
+depth, dropped pixels, holes in blobs, at depth edges and in the projector's shadow
+(:mod:`~diffreg_ops.data._sensor`), image noise; each random part is drawn from a stream
+of its own seeded by the caller. The renderer also returns the clean depth, the ground
+truth that the pairs keep beside the sensor's.
 
 ``render_arrays``, ``check_noise`` and ``as_f64`` are not exported: they are the frame
 renderer and the checks that the pairs (:mod:`~diffreg_ops.data.synthetic`) share; the
@@ -29,6 +32,7 @@ from .._checks import check_choice, check_float, check_image_size, check_shape
 from ..camera import pixel_rays
 from ._io import depth_to_tensor, image_to_tensor
 from ._seeds import seed_rng
+from ._sensor import blob_holes, edge_holes, shadow_holes
 from ._shading import albedo, shade
 
 if TYPE_CHECKING:
@@ -51,18 +55,53 @@ intersector, needs rtree), ``"auto"`` (embree when installed, else triangle)."""
 
 
 class SensorNoise(NamedTuple):
-    """Sensor noise applied to rendered frames (all zero: a perfect sensor).
+    """The depth sensor's errors, applied to rendered frames (the defaults: a perfect sensor).
+
+    A Kinect-like structured-light sensor (7-Scenes' camera) is modelled in five parts, each
+    off by default and each drawn from a stream of its own (switching one on leaves the
+    others' values as they were); the holes are computed from the clean geometry
+    (:mod:`~diffreg_ops.data._sensor` explains each):
 
     Attributes:
-        depth_std: standard deviation of the depth noise at 1 m, in metres; it grows as
-            ``depth_std * z**2`` (the axial noise of structured-light sensors).
-        drop_rate: probability that a pixel's depth is dropped (set to 0, invalid).
+        depth_std: standard deviation of the axial depth noise at 1 m, in metres; it grows
+            as ``depth_std * z**2`` (structured light measures disparity, so its error in
+            ``z`` grows with the square of the distance; Kinect v1: about 0.0015-0.0025).
+        drop_rate: probability that a pixel's depth is dropped (set to 0, invalid),
+            independently for every pixel.
         image_std: standard deviation of additive Gaussian noise on the image in ``[0, 1]``.
+        hole_blobs: expected fraction of pixels lost in blob-shaped holes (a smooth random
+            field thresholded), in ``[0, 1)``.
+        blob_size: the blobs' scale: the standard deviation of the field's Gaussian filter
+            as a fraction of the image width (0.03: about 5 px at 160, 19 px at 640).
+        edge_holes: pixels lost on each side of a depth edge (0: none; 1: the pixels
+            adjacent to the jump).
+        edge_jump: relative depth difference of two 4-neighbours that makes an edge
+            (``|z1 - z2| > edge_jump * min(z1, z2)``).
+        shadow_baseline: distance in metres from the camera to a projector on its right
+            (``+x``); pixels the projector cannot see are lost, a band left of every
+            foreground object ``fx b (1/z_near - 1/z_far)`` pixels wide (0: no projector
+            shadow; Kinect v1's baseline is 0.075).
     """
 
     depth_std: float = 0.0
     drop_rate: float = 0.0
     image_std: float = 0.0
+    hole_blobs: float = 0.0
+    blob_size: float = 0.03
+    edge_holes: int = 0
+    edge_jump: float = 0.05
+    shadow_baseline: float = 0.0
+
+    @property
+    def changes_depth(self) -> bool:
+        """Whether the sensor's depth differs from the clean depth (some depth error is on)."""
+        return (
+            self.depth_std > 0
+            or self.drop_rate > 0
+            or self.hole_blobs > 0
+            or self.edge_holes > 0
+            or self.shadow_baseline > 0
+        )
 
 
 class RGBDFrame(NamedTuple):
@@ -151,15 +190,26 @@ def default_intrinsics(height: int, width: int, dtype: torch.dtype = torch.float
 
 
 def check_noise(noise: SensorNoise | None) -> SensorNoise:
-    """``noise`` checked (``None``: a perfect sensor); ValueError naming the bad field."""
+    """``noise`` checked (``None``: a perfect sensor); ValueError naming the bad field as
+    ``noise.<field>``."""
     if noise is None:
         return SensorNoise()
     if not isinstance(noise, SensorNoise):
         raise ValueError(f"noise: expected a SensorNoise or None, got {type(noise).__name__}")
-    if not (noise.depth_std >= 0.0 and noise.image_std >= 0.0):
-        raise ValueError(f"noise: depth_std and image_std must be >= 0, got {noise}")
-    if not 0.0 <= noise.drop_rate < 1.0:
-        raise ValueError(f"noise.drop_rate: expected a value in [0, 1), got {noise.drop_rate}")
+    for field in ("depth_std", "image_std", "shadow_baseline"):
+        if not getattr(noise, field) >= 0.0:
+            raise ValueError(f"noise.{field}: expected >= 0, got {getattr(noise, field)}")
+    for field in ("drop_rate", "hole_blobs"):
+        if not 0.0 <= getattr(noise, field) < 1.0:
+            raise ValueError(
+                f"noise.{field}: expected a value in [0, 1), got {getattr(noise, field)}"
+            )
+    for field in ("blob_size", "edge_jump"):
+        if not getattr(noise, field) > 0.0:
+            raise ValueError(f"noise.{field}: expected > 0, got {getattr(noise, field)}")
+    e = noise.edge_holes
+    if isinstance(e, bool) or not isinstance(e, int | np.integer) or e < 0:
+        raise ValueError(f"noise.edge_holes: expected an int >= 0, got {e!r}")
     return noise
 
 
@@ -196,9 +246,11 @@ def render_arrays(
     noise_seed: tuple[int, ...],
     backend: str,
     color: bool = True,
-) -> tuple[np.ndarray | None, np.ndarray]:
-    """Render one frame: (H, W, 3) uint8 image (None without ``color``) and (H, W) uint16
-    depth in millimetres. The depth does not depend on ``color`` (separate noise streams)."""
+) -> tuple[np.ndarray | None, np.ndarray, np.ndarray]:
+    """Render one frame: (H, W, 3) uint8 image (None without ``color``), (H, W) uint16
+    sensor depth and (H, W) uint16 clean depth, in millimetres (the clean depth is the
+    sensor depth's very array when ``noise`` leaves the depth alone). The depths do not
+    depend on ``color`` (separate noise streams)."""
     rays_cam = _camera_rays(tuple(K.reshape(-1).tolist()), height, width)  # (N, 3), z = 1
     Rn, tn = R.numpy(), t.numpy()
     d = rays_cam @ Rn  # world directions R^T d_cam, unnormalised
@@ -215,7 +267,7 @@ def render_arrays(
     depth = np.divide(num, denom, out=np.zeros(N), where=ok)
     good = ok & (depth > _MIN_DEPTH)
     depth[~good] = 0.0
-    hit_depth = depth  # noise-free, for the colour
+    hit_depth = depth  # noise-free, for the colour and the clean depth
 
     depth_rng = seed_rng(*noise_seed, 0)
     if noise.depth_std > 0:
@@ -224,9 +276,17 @@ def render_arrays(
         depth = np.where(depth > _MIN_DEPTH, depth, 0.0)
     if noise.drop_rate > 0:
         depth = np.where(depth_rng.random(N) < noise.drop_rate, 0.0, depth)
-    depth_mm = np.clip(np.round(depth * 1000.0), 0, 65535).astype(np.uint16).reshape(height, width)
+    if noise.hole_blobs > 0 or noise.edge_holes > 0 or noise.shadow_baseline > 0:
+        clean = hit_depth.reshape(height, width)
+        sigma = noise.blob_size * width
+        holes = blob_holes(clean.shape, noise.hole_blobs, sigma, seed_rng(*noise_seed, 2))
+        holes |= edge_holes(clean, noise.edge_holes, noise.edge_jump)
+        holes |= shadow_holes(clean, float(K[0, 0]), noise.shadow_baseline)
+        depth = np.where(holes.reshape(-1), 0.0, depth)
+    depth_mm = _to_mm(depth, height, width)
+    clean_mm = _to_mm(hit_depth, height, width) if noise.changes_depth else depth_mm
     if not color:
-        return None, depth_mm
+        return None, depth_mm, clean_mm
 
     rgb = np.zeros((N, 3))
     if good.all():
@@ -239,7 +299,12 @@ def render_arrays(
     if noise.image_std > 0:
         rgb = rgb + noise.image_std * seed_rng(*noise_seed, 1).normal(size=rgb.shape)
     image = np.round(np.clip(rgb, 0.0, 1.0) * 255.0).astype(np.uint8).reshape(height, width, 3)
-    return image, depth_mm
+    return image, depth_mm, clean_mm
+
+
+def _to_mm(depth: np.ndarray, height: int, width: int) -> np.ndarray:
+    """(N,) depth in metres as the (H, W) uint16 millimetres a sensor and the files hold."""
+    return np.clip(np.round(depth * 1000.0), 0, 65535).astype(np.uint16).reshape(height, width)
 
 
 def render_rgbd(
@@ -293,7 +358,7 @@ def render_rgbd(
     noise = check_noise(noise)
     raycast_backend(backend)
     K64, R64, t64 = as_f64(K, "K", (3, 3)), as_f64(R, "R", (3, 3)), as_f64(t, "t", (3,))
-    image, depth_mm = render_arrays(
+    image, depth_mm, _ = render_arrays(
         scene, K64, R64, t64, int(height), int(width), noise, (scene.seed, noise_seed, 1), backend
     )
     if image is None:  # not reached: colour was asked for

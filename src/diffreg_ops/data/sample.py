@@ -38,6 +38,10 @@ class Sample(NamedTuple):
             :func:`diffreg_ops.data.cloud_visibility`).
         scene: the scene's name.
         name: an identifier of the sample within its source (e.g. the image file).
+        depth_gt: :math:`(1, H, W)` the clean depth of the same camera, the ground truth
+            that supervision and metrics use while ``depth`` (the sensor's) is the model's
+            input; the loaders set it (a generator's noise-free depth; on real data the
+            one depth map, ``depth`` itself); ``None``: ``depth`` serves both.
     """
 
     image: torch.Tensor
@@ -49,6 +53,7 @@ class Sample(NamedTuple):
     overlap: float
     scene: str
     name: str
+    depth_gt: torch.Tensor | None = None
 
 
 class SampleBatch(NamedTuple):
@@ -65,6 +70,8 @@ class SampleBatch(NamedTuple):
         overlap: :math:`(B,)`.
         scene: the ``B`` scene names.
         name: the ``B`` sample names.
+        depth_gt: :math:`(B, 1, H, W)` the clean depths (a sample's ``depth`` where its
+            ``depth_gt`` is ``None``).
     """
 
     image: torch.Tensor
@@ -77,6 +84,7 @@ class SampleBatch(NamedTuple):
     overlap: torch.Tensor
     scene: tuple[str, ...]
     name: tuple[str, ...]
+    depth_gt: torch.Tensor
 
     def to(
         self, device: torch.device | str | None = None, dtype: torch.dtype | None = None
@@ -116,6 +124,7 @@ class SampleBatch(NamedTuple):
             overlap=move(self.overlap),
             scene=self.scene,
             name=self.name,
+            depth_gt=move(self.depth_gt),
         )
 
 
@@ -127,12 +136,16 @@ def _check_sample(s: object, i: int, ref: Sample | None) -> Sample:
         dims = {"H": ref.image.shape[1], "W": ref.image.shape[2]}
     check_shape(s.image, f"samples[{i}].image", (3, "H", "W"), dims)
     check_shape(s.depth, f"samples[{i}].depth", (1, "H", "W"), dims)
+    if s.depth_gt is not None:
+        check_shape(s.depth_gt, f"samples[{i}].depth_gt", (1, "H", "W"), dims)
     check_shape(s.points, f"samples[{i}].points", ("N", 3), dims)
     check_shape(s.K, f"samples[{i}].K", (3, 3))
     check_shape(s.R, f"samples[{i}].R", (3, 3))
     check_shape(s.t, f"samples[{i}].t", (3,))
-    for field in ("image", "depth", "points", "K", "R", "t"):
+    for field in ("image", "depth", "points", "K", "R", "t", "depth_gt"):
         x = getattr(s, field)
+        if x is None:  # depth_gt: depth serves both
+            continue
         check_float(x, f"samples[{i}].{field}")
         if ref is not None and (x.dtype != ref.image.dtype or x.device != ref.image.device):
             raise ValueError(
@@ -195,4 +208,5 @@ def collate_samples(samples: Sequence[Sample], pad_value: float = 0.0) -> Sample
         ),
         scene=tuple(s.scene for s in checked),
         name=tuple(s.name for s in checked),
+        depth_gt=torch.stack([s.depth if s.depth_gt is None else s.depth_gt for s in checked]),
     )

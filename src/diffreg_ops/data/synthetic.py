@@ -91,9 +91,10 @@ def iter_pairs(
     ``voxel_size``) and a query frame at most ``max_gap`` frames before or after the
     window (never one of its frames) gives the image and its depth map; the pair is kept if
     its overlap (:func:`image_cloud_overlap` with tolerance ``voxel_size``, computed on the
-    returned float values) is at least ``min_overlap``. Frames are rendered once and shared
-    between pairs. Depth noise and dropped pixels affect the fused clouds as well as the
-    query depth.
+    returned float values of the clean depth) is at least ``min_overlap``. Frames are
+    rendered once and shared between pairs. The sensor's errors (``noise``: depth noise,
+    dropped pixels, holes) affect the fused clouds as well as the query depth ``depth``, the
+    model's input; ``depth_gt`` is the query frame's clean depth, the ground truth.
 
     Args:
         scene: the scene.
@@ -116,8 +117,9 @@ def iter_pairs(
 
     Yields:
         ``num_pairs`` :class:`~diffreg_ops.data.Sample` s (image :math:`(3, H, W)`, depth
-        :math:`(1, H, W)`, points :math:`(N, 3)` in the cloud frame, ``(R, t)`` the
-        cloud-to-camera pose), each as soon as it is built.
+        and depth_gt :math:`(1, H, W)` (one tensor when ``noise`` leaves the depth
+        alone), points :math:`(N, 3)` in the cloud frame, ``(R, t)`` the cloud-to-camera
+        pose), each as soon as it is built.
 
     Raises:
         ValueError: bad options (when iteration starts).
@@ -140,24 +142,26 @@ def iter_pairs(
     T = cloud_frames + 2 * max_gap + 6 * max(num_pairs, 1)
     R_all, t_all = camera_trajectory(scene, T, seed=seed, step=step)
     rng = seed_rng(scene.seed, seed, 0xA1)
-    depths: dict[int, np.ndarray] = {}
+    depths: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # (sensor, clean) millimetres
     images: dict[int, np.ndarray] = {}
     clouds: dict[int, torch.Tensor] = {}
 
-    def depth_of(i: int) -> np.ndarray:
+    def depths_of(i: int) -> tuple[np.ndarray, np.ndarray]:
         if i not in depths:
-            _, depths[i] = render_arrays(
+            _, sensor, clean = render_arrays(
                 scene, K64, R_all[i], t_all[i], height, width, noise, (scene.seed, seed, 2, i),
                 backend, color=False,
             )  # fmt: skip
+            depths[i] = (sensor, clean)
         return depths[i]
 
     def image_of(i: int) -> np.ndarray:
         if i not in images:
-            image, depths[i] = render_arrays(
+            image, sensor, clean = render_arrays(
                 scene, K64, R_all[i], t_all[i], height, width, noise, (scene.seed, seed, 2, i),
                 backend,
             )  # fmt: skip
+            depths[i] = (sensor, clean)
             if image is None:  # not reached: colour was asked for
                 raise RuntimeError("no image was rendered")
             images[i] = image
@@ -167,7 +171,7 @@ def iter_pairs(
         """The cloud fused from frames j .. j + cloud_frames - 1, in the world frame."""
         if j not in clouds:
             idx = range(j, j + cloud_frames)
-            depth = torch.stack([depth_to_tensor(depth_of(i), dtype=f64) for i in idx])
+            depth = torch.stack([depth_to_tensor(depths_of(i)[0], dtype=f64) for i in idx])
             clouds[j] = fuse_depth_frames(
                 depth, K64, R_all[j : j + cloud_frames], t_all[j : j + cloud_frames], voxel_size
             )
@@ -191,17 +195,24 @@ def iter_pairs(
                 t_gt = t_all[q] - R_gt @ t_all[j]
             else:
                 pts, R_gt, t_gt = world, R_all[q], t_all[q]
-            image, depth_mm = image_of(q), depth_of(q)
+            image = image_of(q)
+            depth_mm, clean_mm = depths_of(q)
             out = [
-                x.to(dtype) for x in (depth_to_tensor(depth_mm, dtype=f64), pts, K64, R_gt, t_gt)
+                x.to(dtype) for x in (depth_to_tensor(clean_mm, dtype=f64), pts, K64, R_gt, t_gt)
             ]
-            # the overlap of exactly the values returned, so that it can be recomputed
+            # the overlap of exactly the values returned (the clean depth: the ground truth),
+            # so that it can be recomputed
             depth_o, pts_o, K_o, R_o, t_o = (x.to(f64)[None] for x in out)
             overlap = float(image_cloud_overlap(pts_o, depth_o, K_o, R_o, t_o, voxel_size)[0])
             if overlap >= min_overlap and len(pts) > 0:
+                depth_gt = out[0]
+                if clean_mm is not depth_mm:
+                    depth = depth_to_tensor(depth_mm, dtype=f64).to(dtype)
+                else:
+                    depth = depth_gt
                 yield Sample(
                     image=image_to_tensor(image, dtype),
-                    depth=out[0],
+                    depth=depth,
                     points=out[1],
                     K=out[2],
                     R=out[3],
@@ -209,6 +220,7 @@ def iter_pairs(
                     overlap=overlap,
                     scene=scene.name,
                     name=f"{scene.name}/frame-{q:06d}/cloud-{j:06d}",
+                    depth_gt=depth_gt,
                 )
                 break
         else:

@@ -32,8 +32,8 @@ __all__ = ["evaluate", "evaluate_command"]
 
 
 def _best_overlap(b: Any, groups: torch.Tensor) -> torch.Tensor:
-    """(B, P, N_c) the smaller of a patch pair's two ground-truth overlaps."""
-    gt = patch_overlaps(b.points, groups, b.depth, b.K, b.R, b.t)
+    """(B, P, N_c) the smaller of a patch pair's two ground-truth overlaps (clean depth)."""
+    gt = patch_overlaps(b.points, groups, b.depth_gt, b.K, b.R, b.t)
     return torch.minimum(gt.overlap_2d, gt.overlap_3d)
 
 
@@ -56,7 +56,8 @@ def evaluate(
     IR: share of correspondences within 5 cm (ground-truth depth at the pixel); FMR: IR >=
     10 %; RR: RMSE of the cloud under the two poses < 10 cm; RRE / RTE over the registered
     pairs; PIR: share of matched patch pairs with ground-truth overlap > 0.3 (the smaller of
-    the two sides'; a pair matched twice counts twice).
+    the two sides'; a pair matched twice counts twice). The model reads the sensor's
+    ``depth``; IR and PIR use the clean ``depth_gt`` (the same map on real data).
 
     Args:
         model: the model.
@@ -110,7 +111,7 @@ def evaluate(
         )
         if not oracle_coarse:
             o = _best_overlap(b, reg.groups)
-        fine_depth = b.depth[:, 0, ::2, ::2]
+        fine_depth = b.depth_gt[:, 0, ::2, ::2]
         u = (reg.pixels[..., 0] / 2).round().long()
         v = (reg.pixels[..., 1] / 2).round().long()
         pix_depth = fine_depth[torch.arange(b.image.shape[0])[:, None], v, u]

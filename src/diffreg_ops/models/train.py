@@ -35,10 +35,12 @@ from ..data import (
     MatrDataset,
     Sample,
     SampleBatch,
+    SensorNoise,
     SyntheticPairs,
     SyntheticStream,
     collate_samples,
 )
+from ..data.raycast import check_noise
 from ._checkpoint import CheckpointError, load_weights, read_checkpoint, truncate_log
 from .config import from_table, read_tables
 from .model import ModelConfig, ReferenceModel
@@ -88,6 +90,19 @@ class DataConfig:
         workers: DataLoader worker processes generating the stream (``kind = "stream"``;
             0: in the main process).
         shuffle_buffer: samples the stream holds and draws from at random.
+        depth_noise: the sensor model of the synthetic pairs (``kind = "synthetic"`` or
+            ``"stream"``, and the synthetic held-out pairs; a ``test_root`` folder carries
+            its own): the depth noise's standard deviation at 1 m, growing as ``z**2``
+            (:class:`~diffreg_ops.data.SensorNoise`'s ``depth_std``, ``make-data
+            --depth-noise``). This and the sensor keys below are off by default; the model
+            reads the sensor's depth, its losses and the metrics the clean one.
+        drop_rate: isolated pixels whose depth is lost.
+        image_noise: the image noise's standard deviation (``SensorNoise.image_std``).
+        hole_blobs: fraction of pixels lost in blob-shaped holes.
+        blob_size: the blobs' scale, a fraction of the image width.
+        edge_holes: pixels lost on each side of a depth edge.
+        edge_jump: relative depth jump that makes an edge.
+        shadow_baseline: projector baseline in metres (pixels in its shadow are lost).
     """
 
     kind: str = "synthetic"
@@ -107,6 +122,27 @@ class DataConfig:
     num_points: int = 1024
     workers: int = 1
     shuffle_buffer: int = 16
+    depth_noise: float = 0.0
+    drop_rate: float = 0.0
+    image_noise: float = 0.0
+    hole_blobs: float = 0.0
+    blob_size: float = 0.03
+    edge_holes: int = 0
+    edge_jump: float = 0.05
+    shadow_baseline: float = 0.0
+
+    def noise(self) -> SensorNoise:
+        """The sensor model of the synthetic pairs, from the ``[data]`` sensor keys."""
+        return SensorNoise(
+            depth_std=self.depth_noise,
+            drop_rate=self.drop_rate,
+            image_std=self.image_noise,
+            hole_blobs=self.hole_blobs,
+            blob_size=self.blob_size,
+            edge_holes=self.edge_holes,
+            edge_jump=self.edge_jump,
+            shadow_baseline=self.shadow_baseline,
+        )
 
     def __post_init__(self) -> None:
         check_choice(self.kind, "[data] kind", DataKind)
@@ -119,6 +155,13 @@ class DataConfig:
             )
         if self.workers < 0:
             raise ValueError(f"[data] workers: expected >= 0, got {self.workers}")
+        try:
+            check_noise(self.noise())
+        except ValueError as exc:  # name the [data] key, not the SensorNoise field
+            msg = str(exc)
+            for field, key in (("depth_std", "depth_noise"), ("image_std", "image_noise")):
+                msg = msg.replace(f"noise.{field}:", f"noise.{key}:")
+            raise ValueError(msg.replace("noise.", "[data] ", 1)) from None
 
 
 @dataclass
@@ -231,6 +274,7 @@ def _as_float32(s: Sample) -> Sample:
         K=s.K.float(),
         R=s.R.float(),
         t=s.t.float(),
+        depth_gt=None if s.depth_gt is None else s.depth_gt.float(),
     )
 
 
@@ -252,6 +296,7 @@ def _stream_loader(
         shuffle_buffer=data.shuffle_buffer,
         height=data.height,
         width=data.width,
+        noise=data.noise(),
     )
     loader = torch.utils.data.DataLoader(
         stream,
@@ -288,7 +333,12 @@ def make_dataset(data: DataConfig, split: str) -> PreparedPairs:
         base = MatrDataset(data.root, data.train_split, image_scale=data.image_scale)
     elif split == "train":
         base = SyntheticPairs(
-            data.scenes, data.pairs_per_scene, data.seed, height=data.height, width=data.width
+            data.scenes,
+            data.pairs_per_scene,
+            data.seed,
+            height=data.height,
+            width=data.width,
+            noise=data.noise(),
         )
     else:
         base = SyntheticPairs(
@@ -297,6 +347,7 @@ def make_dataset(data: DataConfig, split: str) -> PreparedPairs:
             data.test_seed,
             height=data.height,
             width=data.width,
+            noise=data.noise(),
         )
     return PreparedPairs(base, data.num_points, seed=0 if split == "train" else 1)
 
@@ -492,7 +543,8 @@ def train(
             b = data.batch(mine).to(device)
         gen = torch.Generator().manual_seed(train_cfg.seed * 7919 + step * 101 + rank)
         t0 = time.perf_counter()
-        res = net(b.image, b.points, b.K, b.depth, b.R, b.t, generator=gen)
+        # the sensor's depth is the input, the clean one the supervision
+        res = net(b.image, b.points, b.K, b.depth, b.R, b.t, generator=gen, depth_gt=b.depth_gt)
         opt.zero_grad(set_to_none=True)
         res.loss.backward()
         if train_cfg.grad_clip > 0:
