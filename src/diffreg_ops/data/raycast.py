@@ -11,8 +11,8 @@ Images are quantised to 8 bits and depth to millimetres, as a sensor and the on-
 (:mod:`diffreg_ops.data.matr`) do, so a sample written and read back is bit for bit the
 same. Sensor noise (:class:`SensorNoise`): depth noise growing with the square of the
 depth, dropped pixels, holes in blobs, at depth edges and in the projector's shadow
-(:mod:`~diffreg_ops.data._sensor`), image noise; each random part is drawn from a stream
-of its own seeded by the caller. The renderer also returns the clean depth, the ground
+(:mod:`~diffreg_ops.data._sensor`), image noise; the random parts are drawn from streams
+seeded by the caller. The renderer also returns the clean depth, the ground
 truth that the pairs keep beside the sensor's.
 
 ``render_arrays``, ``check_noise`` and ``as_f64`` are not exported: they are the frame
@@ -57,9 +57,10 @@ intersector, needs rtree), ``"auto"`` (embree when installed, else triangle)."""
 class SensorNoise(NamedTuple):
     """The depth sensor's errors, applied to rendered frames (the defaults: a perfect sensor).
 
-    A Kinect-like structured-light sensor (7-Scenes' camera) is modelled in five parts, each
-    off by default and each drawn from a stream of its own (switching one on leaves the
-    others' values as they were); the holes are computed from the clean geometry
+    A Kinect-like structured-light sensor (7-Scenes' camera) is modelled in five parts of
+    the depth, each off by default. The holes (blobs, edges, shadow) are computed from the
+    clean geometry and the blobs drawn from a stream of their own, so switching them on
+    leaves the depth noise and the isolated drops as they were
     (:mod:`~diffreg_ops.data._sensor` explains each):
 
     Attributes:
