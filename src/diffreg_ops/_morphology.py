@@ -30,6 +30,7 @@ carries its source along at no extra cost.
 from __future__ import annotations
 
 import math
+import struct
 import threading
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
@@ -109,8 +110,9 @@ def float_domain(dtype: torch.dtype, threshold: float) -> Domain:
     # 2^30 > 1 / ulp(0.1) in float32 (ulp = 2^-27); 2^60 for float64 (ulp = 2^-56)
     scale = 2.0**30 if torch.finfo(dtype).bits <= 32 else 2.0**60
     low = -(2.0**100) if torch.finfo(dtype).max > 2.0**101 else torch.finfo(dtype).min
-    # the threshold as ``x > threshold`` sees it: rounded to the tensor's dtype
-    t = float(torch.tensor(threshold, dtype=dtype).item())
+    # the threshold as ``x > threshold`` sees it: rounded to the tensor's dtype (in plain
+    # Python for float32 / float64: no tensor, so no graph break under torch.compile)
+    t = _rounded(threshold, dtype)
     return Domain("float", -math.inf, math.inf, 0.0, low, scale, t)
 
 
@@ -124,12 +126,20 @@ def _sortable32(bits: Tensor) -> Tensor:
     return bits ^ (bits >> 31).bitwise_and_(0x7FFFFFFF)
 
 
-@cache
+def _rounded(value: float, dtype: torch.dtype) -> float:
+    """``value`` rounded to ``dtype`` (a host-side constant)."""
+    if dtype == torch.float64:
+        return float(value)
+    if dtype == torch.float32:
+        return float(struct.unpack("<f", struct.pack("<f", value))[0])
+    return float(torch.tensor(value, dtype=dtype).item())
+
+
 def _threshold_code32(dtype: torch.dtype, threshold: float) -> int:
-    """The order code of ``threshold`` rounded to ``dtype``, as ``x > threshold`` sees it
-    (cached: a host-side constant, computed once per dtype)."""
-    t32 = torch.tensor([threshold], dtype=dtype).to(torch.float32)
-    return int(_sortable32(t32.view(torch.int32)).item())
+    """The order code of ``threshold`` rounded to ``dtype``, as ``x > threshold`` sees it:
+    :func:`_sortable32` of its float32 bits, in plain Python."""
+    (bits,) = struct.unpack("<i", struct.pack("<f", _rounded(threshold, dtype)))
+    return int(bits ^ ((bits >> 31) & 0x7FFFFFFF))
 
 
 class KeyCodec:
