@@ -72,12 +72,13 @@ def test_the_data_have_a_sensor_depth_unlike_the_clean_one() -> None:
 @pytest.mark.filterwarnings("ignore:bpnp")  # the untrained model's poses are far off
 def test_forward_supervises_with_depth_gt_and_reads_depth_as_input() -> None:
     torch.manual_seed(0)
-    rgb = ReferenceModel(ModelConfig(**TINY, gamma=0.01)).eval()  # CSD on: the stand-in's truth
+    # CSD on, with the stand-in prior, whose latents are made from the true depth
+    rgb = ReferenceModel(ModelConfig(**TINY, gamma=0.01, csd_prior="standin")).eval()
     sensor_in = _losses(rgb, _variant("sensor", "clean"))
     clean_in = _losses(rgb, _variant("clean", "clean"))
     assert torch.equal(sensor_in, clean_in)
     truth_from_sensor = _losses(rgb, _variant("sensor", "sensor"))
-    assert (truth_from_sensor[:3] != sensor_in[:3]).all()  # coarse, fine, offset
+    assert (truth_from_sensor != sensor_in).all()  # coarse, fine, offset, CSD
     # depth_gt=None: the depth is the truth too (as before)
     assert torch.equal(_losses(rgb, _variant("sensor", "clean"), pass_gt=False), truth_from_sensor)
     # an RGB-D model reads the sensor's depth: the clean one as input changes its losses
