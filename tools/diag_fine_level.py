@@ -28,7 +28,7 @@ from diffreg_ops.metrics import RegistrationEvaluator, registration_rmse
 from diffreg_ops.models import coarse_pnp, load_checkpoint, load_config, patch_centre_pixels
 from diffreg_ops.models.encoders import ImageEncoder
 from diffreg_ops.models.evaluation import _best_overlap
-from diffreg_ops.models.matching import dual_softmax
+from diffreg_ops.models.matching import dual_softmax, subpixel_expectation, subpixel_pixels
 from diffreg_ops.models.train import make_dataset
 from diffreg_ops.ransac import pnp_ransac
 
@@ -38,12 +38,31 @@ def _quantiles(x: torch.Tensor) -> str:
     return f"{q[0]:5.2f} {q[1]:5.2f} {q[2]:5.2f}   <2 px {100 * (x < 2).float().mean():4.1f} %"
 
 
+def _matches(model, e, pi, ni, score, subpixel):  # type: ignore[no-untyped-def]
+    """The fine matches of the pairs ``(pi, ni)``; with ``subpixel``, at expected pixels."""
+    cfg = model.config
+    corr, pixel_sets, point_sets = model._correspondences(e, pi, ni, score)
+    if subpixel:
+        expected = subpixel_expectation(
+            e.fine_2d,
+            e.fine_3d,
+            pixel_sets,
+            point_sets,
+            e.grid,
+            cfg.temperature,
+            cfg.centre_features,
+        )
+        corr = corr._replace(pixels=subpixel_pixels(corr, expected, point_sets, cfg.per_patch))
+    return corr
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("config")
     ap.add_argument("checkpoint")
     ap.add_argument("--root", help="held-out / validation folder (default: the config's)")
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--subpixel", action="store_true", help="the matches' expected pixels")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     model_cfg, data_cfg, _ = load_config(args.config)
@@ -89,7 +108,7 @@ def main() -> None:
             flat = scores.flatten(1)
             top = flat.topk(cfg.test_patches, dim=1).indices
             pi, ni = top // nc, top % nc
-            corr, _, _ = model._correspondences(e, pi, ni, torch.gather(flat, 1, top))
+            corr = _matches(model, e, pi, ni, torch.gather(flat, 1, top), args.subpixel)
             x, off = model._offsets(e, corr, b.points, b.K)
             if cfg.use_dct:
                 x = x + off
@@ -119,7 +138,7 @@ def main() -> None:
             o = _best_overlap(b, e.groups)
             otop = o.flatten(1).topk(cfg.test_patches, dim=1).indices
             opi, oni = otop // nc, otop % nc
-            oc, _, _ = model._correspondences(e, opi, oni, torch.gather(flat, 1, otop))
+            oc = _matches(model, e, opi, oni, torch.gather(flat, 1, otop), args.subpixel)
             ox = model._offsets(e, oc, b.points, b.K)[0]
             otruth, _ = project_points(ox, b.K, b.R, b.t)
             ovis = nearest_pixel_visibility(ox, b.depth, b.K, b.R, b.t, 0.05).visible
