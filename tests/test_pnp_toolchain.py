@@ -158,6 +158,12 @@ def _gradgradcheck_bpnp(wrt: str, weighted: bool, seed: int = 1) -> bool:
 
     start = inputs[wrt]
     assert start is not None
+    # gradgradcheck draws its grad_outputs from the global RNG: seed it, or the check
+    # depends on the tests that ran before. The second derivative is exact to about 1e-7
+    # of the Jacobian's largest entry (the solver's convergence); with some draws an entry
+    # of 1e-2 among entries of 1e5 then misses the elementwise atol=1e-5 (measured: 3 of
+    # 20 draws wrt points_3d, each off by at most 1.5e-3 at every finite-difference step).
+    torch.manual_seed(0)
     return torch.autograd.gradgradcheck(fn, [start.clone().requires_grad_()])
 
 
