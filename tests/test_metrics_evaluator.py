@@ -248,3 +248,33 @@ def test_registration_recall_interval_brackets_the_recall_and_narrows_with_pairs
         ev.registration_recall_interval(confidence=1.0)
     with pytest.raises(ValueError, match="no pair"):
         metrics.RegistrationEvaluator().registration_recall_interval()
+
+
+def _registered_as(ok: list[bool], scenes: int = 2) -> metrics.RegistrationEvaluator:
+    ev = metrics.RegistrationEvaluator()
+    for k in range(scenes):
+        rmse = [0.05 if o else 0.5 for o in ok]
+        n = len(rmse)
+        ev.add(f"s{k}", inlier_ratio=[0.2] * n, rmse=rmse, rre=[1.0] * n, rte=[0.1] * n)
+    return ev
+
+
+def test_registration_recall_difference_is_paired() -> None:
+    # 400 pairs a scene; b misses 20 of the 300 that a registers, and registers nothing else
+    a = _registered_as([True] * 300 + [False] * 100)
+    b = _registered_as([True] * 280 + [False] * 120)
+    diff, lo, hi = a.registration_recall_difference(b)
+    assert diff == pytest.approx(0.05)
+    assert 0 < lo < 0.05 < hi
+    # the paired standard error: sqrt(q (1 - q) / n), q = 20 / 400 the share that differ
+    assert abs((hi - lo) / 2 - 1.96 * (0.05 * 0.95 / 800) ** 0.5) < 0.005
+    # the unpaired intervals overlap: they cannot tell the two apart
+    assert b.registration_recall_interval()[1] > a.registration_recall_interval()[0]
+    # antisymmetric, and zero against itself
+    d2, lo2, hi2 = b.registration_recall_difference(a)
+    assert d2 == pytest.approx(-diff) and lo2 == pytest.approx(-hi) and hi2 == pytest.approx(-lo)
+    assert a.registration_recall_difference(a) == (0.0, 0.0, 0.0)
+    with pytest.raises(ValueError, match="other: expected the same scenes"):
+        a.registration_recall_difference(_registered_as([True] * 400, scenes=1))
+    with pytest.raises(ValueError, match="confidence"):
+        a.registration_recall_difference(b, confidence=0.0)

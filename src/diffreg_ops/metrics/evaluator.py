@@ -335,6 +335,66 @@ class RegistrationEvaluator:
             >>> 0.0 <= low <= 0.75 <= high <= 1.0
             True
         """
+        return self._bootstrap_recall(None, confidence, resamples, seed)
+
+    def registration_recall_difference(
+        self,
+        other: RegistrationEvaluator,
+        confidence: float = 0.95,
+        resamples: int = 2000,
+        seed: int = 0,
+    ) -> tuple[float, float, float]:
+        """This evaluator's RR minus ``other``'s on the same pairs, with a paired interval.
+
+        For comparing two models (an ablation) on one held-out set: each resample draws
+        the same pairs for both, as :meth:`registration_recall_interval` draws them, so
+        the pairs that both register or both miss do not widen the interval. The
+        difference is outside the noise when the interval excludes 0.
+
+        Args:
+            other: an evaluator that has seen the same scenes, with as many pairs each, in
+                the same order.
+            confidence: in ``(0, 1)``.
+            resamples: bootstrap resamples (>= 1).
+            seed: the draws' seed.
+
+        Returns:
+            ``(difference, low, high)``, fractions in ``[-1, 1]``.
+
+        Raises:
+            ValueError: no pair added, scenes or pair counts that differ from ``other``'s,
+                or ``confidence`` / ``resamples`` out of range.
+
+        Example:
+            >>> a, b = RegistrationEvaluator(), RegistrationEvaluator()
+            >>> a.add("s", inlier_ratio=[0.2] * 4, rmse=[0.05] * 4, rre=[1.0] * 4, rte=[0.1] * 4)
+            >>> b.add("s", inlier_ratio=[0.2] * 4, rmse=[0.05, 0.5, 0.5, 0.5],
+            ...       rre=[1.0] * 4, rte=[0.1] * 4)
+            >>> diff, low, high = a.registration_recall_difference(b)
+            >>> diff, 0.0 < low <= diff <= high
+            (0.75, True)
+        """
+        sizes = {k: len(v) for k, v in self._pairs.items()}
+        theirs = {k: len(v) for k, v in other._pairs.items()}
+        if sizes != theirs:
+            raise ValueError(
+                "other: expected the same scenes with as many pairs each "
+                f"({len(sizes)} scenes, {sum(sizes.values())} pairs here; "
+                f"{len(theirs)} scenes, {sum(theirs.values())} pairs there)"
+            )
+        diff = self.summary().registration_recall - other.summary().registration_recall
+        lo, hi = self._bootstrap_recall(other, confidence, resamples, seed)
+        return diff, lo, hi
+
+    def _bootstrap_recall(
+        self,
+        other: RegistrationEvaluator | None,
+        confidence: float,
+        resamples: int,
+        seed: int,
+    ) -> tuple[float, float]:
+        """The central interval of RR (minus ``other``'s on the same draws), resampled
+        within scenes."""
         if not 0 < confidence < 1:
             raise ValueError(f"confidence: expected in (0, 1), got {confidence!r}")
         if resamples < 1:
@@ -343,14 +403,19 @@ class RegistrationEvaluator:
             raise ValueError("RegistrationEvaluator: no pair has been added")
         gen = torch.Generator().manual_seed(seed)
         total = torch.zeros(resamples, dtype=torch.float64)
-        for rows in self._pairs.values():
-            ok = torch.tensor([r[2] < self.rmse_threshold for r in rows], dtype=torch.float64)
+        for name, rows in self._pairs.items():
+            ok = self._registered(rows)
+            if other is not None:
+                ok = ok - other._registered(other._pairs[name])
             draw = torch.randint(0, len(rows), (resamples, len(rows)), generator=gen)
             total += ok[draw].mean(dim=1)
         rr = total / len(self._pairs)
         tail = (1 - confidence) / 2
         q = torch.quantile(rr, torch.tensor([tail, 1 - tail], dtype=torch.float64))
         return float(q[0]), float(q[1])
+
+    def _registered(self, rows: list[_Row]) -> torch.Tensor:
+        return torch.tensor([r[2] < self.rmse_threshold for r in rows], dtype=torch.float64)
 
     def scenes_without_errors(self) -> list[str]:
         """The scenes with no RRE/RTE (no registered pair, or, with ``errors_over="all"``,

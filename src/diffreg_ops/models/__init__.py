@@ -15,7 +15,7 @@ from .encoders import (
     farthest_point_sampling,
     knn,
 )
-from .evaluation import evaluate
+from .evaluation import evaluate, evaluate_config
 from .geometric import DistanceEmbedding, lift_patches, lift_pixels
 from .learned_prior import (
     PixelLatents,
@@ -80,6 +80,7 @@ __all__ = [
     "coarse_pnp",
     "dual_softmax",
     "evaluate",
+    "evaluate_config",
     "farthest_point_sampling",
     "fine_match",
     "kabsch",

@@ -28,7 +28,7 @@ from .matching import patch_overlaps
 from .model import ReferenceModel
 from .train import PreparedPairs, load_checkpoint, load_config, make_dataset, resolve_device
 
-__all__ = ["evaluate", "evaluate_command"]
+__all__ = ["evaluate", "evaluate_command", "evaluate_config"]
 
 
 def _best_overlap(b: Any, groups: torch.Tensor) -> torch.Tensor:
@@ -143,6 +143,61 @@ def evaluate(
     return ev
 
 
+def evaluate_config(
+    config: str | Path,
+    checkpoint: str | Path,
+    use_dct: bool | None = None,
+    progress: bool = True,
+    verify: bool | None = None,
+    oracle_coarse: bool = False,
+    prior_sigma: float | None = None,
+    protocol: Literal["diffreg", "2d3dmatr"] = "diffreg",
+    test_root: str | None = None,
+) -> RegistrationEvaluator:
+    """:func:`evaluate` a checkpoint as a config runs it (what ``diffreg-ops eval`` prints).
+
+    The architecture and weights are the checkpoint's; the config's ``[model]`` inference
+    settings (``models.config.INFERENCE_KEYS``) replace the checkpoint's, its ``[data]``
+    names the held-out pairs, and its ``[train]`` gives the device, the batch size and the
+    torch thread count (results then repeat across hosts). The arguments are
+    :func:`evaluate_command`'s.
+
+    Returns:
+        the filled :class:`~diffreg_ops.metrics.RegistrationEvaluator`.
+
+    Raises:
+        FileNotFoundError: missing files.
+        ValueError: a bad config, or a checkpoint that is not readable.
+    """
+    model_cfg, data_cfg, train_cfg = load_config(config)
+    model, _ = load_checkpoint(checkpoint)
+    # the architecture is the checkpoint's; how it is run, the config's
+    model.config = dataclasses.replace(
+        model.config, **{k: getattr(model_cfg, k) for k in INFERENCE_KEYS}
+    )
+    if use_dct is None:
+        use_dct = model_cfg.use_dct  # the config's inference switch (the no-DCT ablation)
+    if prior_sigma is None:
+        prior_sigma = model_cfg.coarse_prior_sigma
+    if test_root is not None:
+        data_cfg.test_root = test_root
+    data = make_dataset(data_cfg, "test")
+    if train_cfg.threads > 0:
+        torch.set_num_threads(train_cfg.threads)
+    return evaluate(
+        model,
+        data,
+        batch_size=train_cfg.eval_batch_size,
+        use_dct=use_dct,
+        verify=verify,
+        progress=progress,
+        device=resolve_device(train_cfg.device),
+        oracle_coarse=oracle_coarse,
+        prior_sigma=prior_sigma,
+        protocol=protocol,
+    )
+
+
 def evaluate_command(
     config: str | Path,
     checkpoint: str | Path,
@@ -185,33 +240,17 @@ def evaluate_command(
             a checkpoint that is not readable (truncated, corrupt, of another kind).
     """
     out = out or sys.stdout
-    model_cfg, data_cfg, train_cfg = load_config(config)
-    model, _ = load_checkpoint(checkpoint)
-    # the architecture is the checkpoint's; how it is run, the config's
-    model.config = dataclasses.replace(
-        model.config, **{k: getattr(model_cfg, k) for k in INFERENCE_KEYS}
-    )
-    if use_dct is None:
-        use_dct = model_cfg.use_dct  # the config's inference switch (the no-DCT ablation)
-    if prior_sigma is None:
-        prior_sigma = model_cfg.coarse_prior_sigma
-    if test_root is not None:
-        data_cfg.test_root = test_root
-    data = make_dataset(data_cfg, "test")
-    if train_cfg.threads > 0:  # the config's thread count: results then repeat across hosts
-        torch.set_num_threads(train_cfg.threads)
     t0 = time.perf_counter()
-    ev = evaluate(
-        model,
-        data,
-        batch_size=train_cfg.eval_batch_size,
+    ev = evaluate_config(
+        config,
+        checkpoint,
         use_dct=use_dct,
-        verify=verify,
         progress=progress,
-        device=resolve_device(train_cfg.device),
+        verify=verify,
         oracle_coarse=oracle_coarse,
         prior_sigma=prior_sigma,
         protocol=protocol,
+        test_root=test_root,
     )
     s = ev.summary()
     low, high = ev.registration_recall_interval()
