@@ -78,15 +78,17 @@ def farthest_point_sampling(points: torch.Tensor, num: int) -> torch.Tensor:
     b, n, _ = points.shape
     if not 1 <= num <= n:
         raise ValueError(f"num: expected 1 <= num <= {n}, got {num}")
-    idx = torch.zeros(b, num, dtype=torch.long, device=points.device)
+    picks = [torch.zeros(b, 1, dtype=torch.long, device=points.device)]
     dist = torch.full((b, n), float("inf"), dtype=points.dtype, device=points.device)
-    last = points[:, 0]
-    for i in range(1, num):  # a loop over picks, not over samples or points
-        dist = torch.minimum(dist, (points - last[:, None]).square().sum(-1))
-        nxt = dist.argmax(dim=1)
-        idx[:, i] = nxt
-        last = points[torch.arange(b, device=points.device), nxt]
-    return idx
+    last = points[:, :1]
+    for _ in range(1, num):  # a loop over picks, not over samples or points
+        dist = torch.minimum(dist, (points - last).square().sum(-1))
+        picks.append(dist.argmax(dim=1, keepdim=True))
+        last = torch.gather(points, 1, picks[-1][..., None].expand(-1, -1, 3))
+    # the picks are concatenated, not written into a preallocated index tensor: inductor
+    # (torch 2.13, CPU) mis-compiles that in-place write in the loop when the indices are
+    # then gathered (other samples' picks came back; tests/test_models_compile.py)
+    return torch.cat(picks, dim=1)
 
 
 class _ResBlock(nn.Module):

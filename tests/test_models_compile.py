@@ -1,0 +1,110 @@
+"""The reference model under torch.compile: the training step and ``register`` equal eager.
+
+The model's graph holds every layer of the library (encoders, circle losses, DCT, PnP-RANSAC,
+BPnP, render, CSD with the stand-in prior), so this is where layers meet inside one
+compiled region. ``aot_eager`` (dynamo's tracing and the autograd graph, without inductor's
+kernels) runs in CI; inductor compiles the whole step for 30-220 s on a CPU and runs with
+``DIFFREG_OPS_COMPILE_TESTS=1``. Inductor's one mis-compilation found here, the
+farthest-point sampling's in-place index writes, is checked always (it compiles in
+seconds).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from functools import lru_cache
+from typing import Any
+
+import pytest
+import torch
+
+from diffreg_ops.data import SyntheticPairs
+from diffreg_ops.models import ReferenceModel, farthest_point_sampling
+from diffreg_ops.models._geometry import gather
+from diffreg_ops.models.train import PreparedPairs, load_pretrained
+
+heavy_compile = pytest.mark.skipif(
+    os.environ.get("DIFFREG_OPS_COMPILE_TESTS") != "1",
+    reason="compiles for 30-220 s; DIFFREG_OPS_COMPILE_TESTS=1 runs it",
+)
+
+
+def test_farthest_point_sampling_compiled_with_its_gather() -> None:
+    """Inductor once returned other samples' picks here (the picks were written into a
+    preallocated index tensor, then gathered): the nodes were 0.95 off, relative."""
+    pts = torch.rand(2, 256, 3, generator=torch.Generator().manual_seed(0))
+
+    def nodes(p: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        idx = farthest_point_sampling(p, 16)
+        return idx, gather(p, idx)
+
+    torch._dynamo.reset()
+    want, got = nodes(pts), torch.compile(nodes)(pts)
+    assert torch.equal(want[0], got[0]) and torch.equal(want[1], got[1])
+
+
+@lru_cache(maxsize=1)
+def _pairs() -> PreparedPairs:
+    return PreparedPairs(SyntheticPairs(1, 2, seed=7), 2048)
+
+
+def _model() -> tuple[ReferenceModel, list[torch.Tensor]]:
+    """The shipped model on two held-out-like pairs: trained, so that the training step's
+    BPnP pose converges and the render / CSD terms enter the loss."""
+    torch.manual_seed(0)
+    model = load_pretrained()
+    model.config = dataclasses.replace(model.config, test_patches=32, ransac_hypotheses=256)
+    b = _pairs().batch([0, 1])
+    return model, [b.image, b.points, b.K, b.depth, b.R, b.t]
+
+
+def _step(model: ReferenceModel, fn: Any, args: list[torch.Tensor]) -> tuple[Any, torch.Tensor]:
+    out = fn(*args, generator=torch.Generator().manual_seed(0))
+    model.zero_grad()
+    out.loss.backward()
+    grads = [p.grad.flatten() for p in model.parameters() if p.grad is not None]
+    return out, torch.cat(grads)
+
+
+def _check_training_step(backend: str) -> None:
+    model, args = _model()
+    model.train()
+    want, gw = _step(model, model, args)
+    assert float(want.pose_converged) > 0 and float(want.csd) > 0  # every term is live
+    torch._dynamo.reset()
+    got, gg = _step(model, torch.compile(model, backend=backend), args)
+    for name in ("loss", "coarse", "fine", "offset", "csd"):
+        a, c = getattr(want, name), getattr(got, name)
+        assert abs(float(a) - float(c)) <= 1e-4 * abs(float(a)), (name, float(a), float(c))
+    assert float((gw - gg).norm() / gw.norm()) < 1e-4
+
+
+def _check_register(backend: str) -> None:
+    model, args = _model()
+    model.eval()
+    gen = lambda: torch.Generator().manual_seed(0)
+    want = model.register(*args[:4], generator=gen())
+    torch._dynamo.reset()
+    got = torch.compile(model.register, backend=backend)(*args[:4], generator=gen())
+    assert torch.equal(want.pixels, got.pixels)
+    torch.testing.assert_close(got.R, want.R, rtol=1e-4, atol=1e-5)
+    torch.testing.assert_close(got.t, want.t, rtol=1e-4, atol=1e-5)
+
+
+def test_training_step_compiled_aot_eager() -> None:
+    _check_training_step("aot_eager")
+
+
+def test_register_compiled_aot_eager() -> None:
+    _check_register("aot_eager")
+
+
+@heavy_compile
+def test_training_step_compiled_inductor() -> None:
+    _check_training_step("inductor")
+
+
+@heavy_compile
+def test_register_compiled_inductor() -> None:
+    _check_register("inductor")
