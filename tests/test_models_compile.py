@@ -3,10 +3,10 @@
 The model's graph holds every layer of the library (encoders, circle losses, DCT, PnP-RANSAC,
 BPnP, render, CSD with the stand-in prior), so this is where layers meet inside one
 compiled region. ``aot_eager`` (dynamo's tracing and the autograd graph, without inductor's
-kernels) runs in CI; inductor compiles the whole step for 30-220 s on a CPU and runs with
-``DIFFREG_OPS_COMPILE_TESTS=1``. Inductor's one mis-compilation found here, the
-farthest-point sampling's in-place index writes, is checked always (it compiles in
-seconds).
+kernels) runs in CI in float32; inductor compiles the whole step for several minutes on a
+CPU and runs, in float64, with ``DIFFREG_OPS_COMPILE_TESTS=1``. Inductor's one
+mis-compilation found here, the farthest-point sampling's in-place index writes, is checked
+always (it compiles in seconds).
 """
 
 from __future__ import annotations
@@ -26,7 +26,7 @@ from diffreg_ops.models.train import PreparedPairs, load_pretrained
 
 heavy_compile = pytest.mark.skipif(
     os.environ.get("DIFFREG_OPS_COMPILE_TESTS") != "1",
-    reason="compiles for 30-220 s; DIFFREG_OPS_COMPILE_TESTS=1 runs it",
+    reason="compiles for minutes; DIFFREG_OPS_COMPILE_TESTS=1 runs it",
 )
 
 
@@ -49,14 +49,15 @@ def _pairs() -> PreparedPairs:
     return PreparedPairs(SyntheticPairs(1, 2, seed=7), 2048)
 
 
-def _model() -> tuple[ReferenceModel, list[torch.Tensor]]:
+def _model(dtype: torch.dtype = torch.float32) -> tuple[ReferenceModel, list[torch.Tensor]]:
     """The shipped model on two held-out-like pairs: trained, so that the training step's
     BPnP pose converges and the render / CSD terms enter the loss."""
     torch.manual_seed(0)
-    model = load_pretrained()
+    model = load_pretrained().to(dtype)
     model.config = dataclasses.replace(model.config, test_patches=32, ransac_hypotheses=256)
     b = _pairs().batch([0, 1])
-    return model, [b.image, b.points, b.K, b.depth, b.R, b.t]
+    args = [b.image, b.points, b.K, b.depth, b.R, b.t]
+    return model, [a.to(dtype) for a in args]
 
 
 def _step(model: ReferenceModel, fn: Any, args: list[torch.Tensor]) -> tuple[Any, torch.Tensor]:
@@ -67,8 +68,8 @@ def _step(model: ReferenceModel, fn: Any, args: list[torch.Tensor]) -> tuple[Any
     return out, torch.cat(grads)
 
 
-def _check_training_step(backend: str) -> None:
-    model, args = _model()
+def _check_training_step(backend: str, dtype: torch.dtype, rtol: float) -> None:
+    model, args = _model(dtype)
     model.train()
     want, gw = _step(model, model, args)
     assert float(want.pose_converged) > 0 and float(want.csd) > 0  # every term is live
@@ -76,35 +77,40 @@ def _check_training_step(backend: str) -> None:
     got, gg = _step(model, torch.compile(model, backend=backend), args)
     for name in ("loss", "coarse", "fine", "offset", "csd"):
         a, c = getattr(want, name), getattr(got, name)
-        assert abs(float(a) - float(c)) <= 1e-4 * abs(float(a)), (name, float(a), float(c))
-    assert float((gw - gg).norm() / gw.norm()) < 1e-4
+        assert abs(float(a) - float(c)) <= rtol * abs(float(a)), (name, float(a), float(c))
+    assert float((gw - gg).norm() / gw.norm()) < rtol
 
 
-def _check_register(backend: str) -> None:
-    model, args = _model()
+def _check_register(backend: str, dtype: torch.dtype, rtol: float) -> None:
+    model, args = _model(dtype)
     model.eval()
     gen = lambda: torch.Generator().manual_seed(0)
     want = model.register(*args[:4], generator=gen())
     torch._dynamo.reset()
     got = torch.compile(model.register, backend=backend)(*args[:4], generator=gen())
     assert torch.equal(want.pixels, got.pixels)
-    torch.testing.assert_close(got.R, want.R, rtol=1e-4, atol=1e-5)
-    torch.testing.assert_close(got.t, want.t, rtol=1e-4, atol=1e-5)
+    torch.testing.assert_close(got.R, want.R, rtol=rtol, atol=rtol)
+    torch.testing.assert_close(got.t, want.t, rtol=rtol, atol=rtol)
 
 
 def test_training_step_compiled_aot_eager() -> None:
-    _check_training_step("aot_eager")
+    _check_training_step("aot_eager", torch.float32, 1e-4)
 
 
 def test_register_compiled_aot_eager() -> None:
-    _check_register("aot_eager")
+    _check_register("aot_eager", torch.float32, 1e-4)
 
 
+# Inductor in float64. In float32 its kernels round differently from eager's, and the
+# model's discrete choices then flip at near-ties: 3 of 600 kNN groups of the lifted pixels
+# changed, and with them the coarse features (1.4 % of their largest entry), the patch
+# pairs and the pose. Such a flip is a different valid choice, not an error; in float64
+# none happens on these pairs.
 @heavy_compile
 def test_training_step_compiled_inductor() -> None:
-    _check_training_step("inductor")
+    _check_training_step("inductor", torch.float64, 1e-6)
 
 
 @heavy_compile
 def test_register_compiled_inductor() -> None:
-    _check_register("inductor")
+    _check_register("inductor", torch.float64, 1e-6)
