@@ -7,7 +7,13 @@ import torch
 
 import diffreg_ops as dro
 from diffreg_ops.data import SyntheticPairs
-from diffreg_ops.models import ModelConfig, ReferenceModel, coarse_pnp, patch_centre_pixels
+from diffreg_ops.models import (
+    ModelConfig,
+    ReferenceModel,
+    coarse_pnp,
+    patch_centre_pixels,
+    rank_by_pose,
+)
 from diffreg_ops.models import model as model_module
 from diffreg_ops.models.train import PreparedPairs
 
@@ -65,6 +71,67 @@ def test_coarse_pnp_checks_candidates() -> None:
         coarse_pnp(scores, nodes, K, 160, 8, candidates=5)
     with pytest.raises(dro.ShapeError, match="nodes"):
         coarse_pnp(scores, nodes[:, :-1], K, 160, 8)
+
+
+def test_rank_by_pose_puts_the_pairs_the_pose_projects_onto_their_patch_first() -> None:
+    scores, nodes, K, R, t = _scene(outliers=40, seed=1)
+    n = nodes.shape[1]
+    # scores that favour wrong pairs: every pair of node j with patch (j * 7) % 300 best
+    wrong = scores.clone()
+    wrong[0, (torch.arange(n) * 7) % 300, torch.arange(n)] = 1.5 / 2  # below 1, above 1e-3
+    pi, ni, ok = rank_by_pose(wrong.clamp(max=1.0), nodes, R, t, K, 160, 8, n, radius=6.0)
+    uv, _ = dro.project_points(nodes, K, R, t)
+    centre = patch_centre_pixels(pi[0], 160, 8)
+    dist = (centre - uv[0, ni[0]]).norm(dim=-1)
+    # under the true pose every node has a patch within 5.7 px (the 4 nearest centres):
+    # all n returned pairs are consistent, and each is within the radius
+    assert bool(ok.all()) and float(dist.max()) < 6.0
+    # the consistent pairs come first, each group by score
+    _, _, ok_all = rank_by_pose(wrong, nodes, R, t, K, 160, 8, 300 * n, radius=6.0)
+    first_false = int((~ok_all[0]).int().argmax())
+    assert bool(ok_all[0, :first_false].all()) and not bool(ok_all[0, first_false:].any())
+    with pytest.raises(ValueError, match="radius"):
+        rank_by_pose(scores, nodes, R, t, K, 160, 8, 4, radius=0.0)
+    with pytest.raises(ValueError, match="num"):
+        rank_by_pose(scores, nodes, R, t, K, 160, 8, 0, radius=4.0)
+
+
+def test_register_ranks_the_patch_pairs_by_the_coarse_pose(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    torch.manual_seed(0)
+    b = PreparedPairs(SyntheticPairs(1, 1, seed=3, height=48, width=64), 256).batch([0])
+    model = ReferenceModel(ModelConfig(**TINY, coarse_pnp=16.0, coarse_verify=0.0)).eval()
+    gen = lambda: torch.Generator().manual_seed(0)
+    plain = model.register(b.image, b.points, b.K, b.depth, generator=gen())
+    model.config = ModelConfig(**TINY, coarse_pnp=16.0, coarse_verify=0.0, coarse_rank=1e4)
+    ranked = model.register(b.image, b.points, b.K, b.depth, generator=gen())
+    # a radius beyond the image: every pair whose node is in front is consistent, so the
+    # ranking is the scores' (no node is behind the camera at this scene's coarse pose)
+    assert torch.equal(plain.patch_idx, ranked.patch_idx)
+    assert torch.equal(plain.node_idx, ranked.node_idx)
+    # the fine level runs on the pairs rank_by_pose returns, ranked by the coarse PnP's pose
+    poses: list[torch.Tensor] = []
+    real_coarse = model_module.coarse_pnp
+
+    def coarse(*args, **kw):  # type: ignore[no-untyped-def]
+        sol = real_coarse(*args, **kw)
+        poses.append(sol.R)
+        return sol
+
+    def fake_rank(scores, nodes, R, t, K, width, patch, num, radius):  # type: ignore[no-untyped-def]
+        poses.append(R)
+        idx = torch.arange(num)[None]
+        return idx % scores.shape[1], idx % scores.shape[2], torch.ones_like(idx, dtype=torch.bool)
+
+    monkeypatch.setattr(model_module, "coarse_pnp", coarse)
+    monkeypatch.setattr(model_module, "rank_by_pose", fake_rank)
+    got = model.register(b.image, b.points, b.K, b.depth, generator=gen())
+    num = TINY["test_patches"]
+    assert torch.equal(got.patch_idx, torch.arange(num)[None] % 24)  # 6 x 8 patches
+    assert len(poses) == 2 and torch.equal(poses[0], poses[1])
+    with pytest.raises(ValueError, match="coarse_rank"):
+        ModelConfig(coarse_rank=-1.0)
 
 
 TINY = dict(

@@ -6,7 +6,7 @@ See :doc:`/models`. ``diffreg-ops train CONFIG`` / ``diffreg-ops eval CONFIG CKP
 """
 
 from .attention import CoarseAttention
-from .coarse_pose import coarse_pnp, patch_centre_pixels
+from .coarse_pose import coarse_pnp, patch_centre_pixels, rank_by_pose
 from .encoders import (
     ImageEncoder,
     ImageFeatures,
@@ -97,6 +97,7 @@ __all__ = [
     "patch_overlaps",
     "patch_pixels",
     "pose_prior_logits",
+    "rank_by_pose",
     "refit_rigid",
     "rigid_ransac",
     "save_checkpoint",

@@ -12,7 +12,9 @@ on the fine matches it reprojects closely.
 
 It is the 2-D counterpart of the depth's verification
 (:func:`~diffreg_ops.models.verify_patch_pairs`), which fits a rigid motion to the
-depth-lifted patch centres: no depth, no 3-D fit.
+depth-lifted patch centres: no depth, no 3-D fit. :func:`rank_by_pose` is the counterpart
+of that verification's re-ranking: the patch pairs whose node the coarse pose projects
+onto their patch are matched first.
 """
 
 from __future__ import annotations
@@ -20,10 +22,11 @@ from __future__ import annotations
 import torch
 
 from .._checks import check_shape
+from ..camera import project_points
 from ..ransac import RansacSolution, pnp_ransac
 from ._geometry import gather
 
-__all__ = ["coarse_pnp", "patch_centre_pixels"]
+__all__ = ["coarse_pnp", "patch_centre_pixels", "rank_by_pose"]
 
 
 def patch_centre_pixels(patch_idx: torch.Tensor, width: int, patch: int) -> torch.Tensor:
@@ -114,3 +117,66 @@ def coarse_pnp(
         num_hypotheses=num_hypotheses,
         generator=generator,
     )
+
+
+def rank_by_pose(
+    scores: torch.Tensor,
+    nodes: torch.Tensor,
+    R: torch.Tensor,
+    t: torch.Tensor,
+    K: torch.Tensor,
+    width: int,
+    patch: int,
+    num: int,
+    radius: float,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The ``num`` best patch pairs, those that a pose projects consistently first.
+
+    A pair (patch, node) is consistent when the pose projects the node in front of the
+    camera and within ``radius`` pixels of the patch's centre. The consistent pairs rank
+    before all others, each group by score (as :func:`~diffreg_ops.models.verify_patch_pairs`
+    ranks the pairs consistent with its rigid motion; here the pose is
+    :func:`coarse_pnp`'s, and the test is in the image).
+
+    Args:
+        scores: :math:`(B, P, N_c)` coarse matching scores in ``[0, 1]``.
+        nodes: :math:`(B, N_c, 3)` node positions (cloud frame).
+        R: :math:`(B, 3, 3)` camera-from-cloud rotation.
+        t: :math:`(B, 3)` translation.
+        K: :math:`(B, 3, 3)` intrinsics.
+        width: image width in pixels.
+        patch: patch size in pixels.
+        num: pairs to return, ``1 <= num <= P N_c``.
+        radius: pixels.
+
+    Returns:
+        ``(patch_idx, node_idx, consistent)``, each :math:`(B, num)`.
+
+    Raises:
+        ShapeError: shapes that do not agree.
+        ValueError: ``num`` out of range, or ``radius <= 0``.
+
+    Example:
+        >>> K = torch.tensor([[[100.0, 0, 31.5], [0, 100, 23.5], [0, 0, 1]]])
+        >>> nodes = torch.tensor([[[0.0, 0.0, 2.0], [0.0, 0.0, -2.0]]])  # node 1: behind
+        >>> scores = torch.tensor([[[0.1, 0.9]] * 48])  # node 1 scores higher everywhere
+        >>> R, t = torch.eye(3)[None], torch.zeros(1, 3)
+        >>> p, n, ok = rank_by_pose(scores, nodes, R, t, K, 64, 8, 5, radius=6.0)
+        >>> n.tolist(), ok.tolist()  # node 0 projects to (31.5, 23.5), 5.7 px from 4 centres
+        ([[0, 0, 0, 0, 1]], [[True, True, True, True, False]])
+    """
+    dims = check_shape(scores, "scores", ("B", "P", "Nc"))
+    check_shape(nodes, "nodes", ("B", "Nc", 3), dims)
+    b, p, nc = scores.shape
+    if not 1 <= num <= p * nc:
+        raise ValueError(f"num: expected 1 <= num <= {p * nc}, got {num}")
+    if not radius > 0:
+        raise ValueError(f"radius: expected > 0 pixels, got {radius!r}")
+    uv, z = project_points(nodes, K, R.to(nodes.dtype), t.to(nodes.dtype))
+    centres = patch_centre_pixels(torch.arange(p, device=scores.device), width, patch)
+    dist = torch.cdist(centres.to(uv.dtype).expand(b, -1, -1), uv)  # (B, P, Nc)
+    consistent = (dist < radius) & (z > 0)[:, None, :]
+    flat = scores.detach().flatten(1)
+    key = flat + 2.0 * consistent.flatten(1).to(flat.dtype)  # scores <= 1: consistent first
+    idx = key.topk(num, dim=1).indices
+    return idx // nc, idx % nc, torch.gather(consistent.flatten(1), 1, idx)

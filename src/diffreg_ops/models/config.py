@@ -55,6 +55,7 @@ INFERENCE_KEYS = (
     "verify_threshold",
     "fine_verify",
     "coarse_pnp",
+    "coarse_rank",
     "subpixel",
     "ransac_threshold",
     "ransac_hypotheses",
@@ -123,6 +124,10 @@ class ModelConfig:
             draws no hypotheses and refines with BPnP on the fine matches it reprojects
             within ``verify_threshold``. Only 2-D / 3-D matches and the library's PnP
             layers; used when the (3-D) ``coarse_verify`` is off or switched off; 0: off.
+        coarse_rank: inference, with ``coarse_pnp``: pixels; the patch pairs whose node
+            the coarse PnP's pose projects within this distance of the patch's centre are
+            matched first (:func:`~diffreg_ops.models.rank_by_pose`, the 2-D counterpart
+            of ``coarse_verify``'s ranking); 0: the best-scoring pairs.
         subpixel: inference: each fine match's pixel is the expectation of its point's
             softmax over the patch's fine pixels (:func:`~diffreg_ops.models.subpixel_expectation`)
             instead of the best fine pixel.
@@ -182,6 +187,7 @@ class ModelConfig:
     verify_threshold: float = 4.0
     fine_verify: tuple[float, ...] = ()
     coarse_pnp: float = 0.0
+    coarse_rank: float = 0.0
     subpixel: bool = False
     fine_subpixel: float = 0.0
     hessian: str = "exact"
@@ -217,6 +223,8 @@ class ModelConfig:
             raise ValueError("coarse_verify: needs image_input = 'rgbd' (lifted patch centres)")
         if not self.coarse_pnp >= 0:
             raise ValueError(f"coarse_pnp: expected >= 0 pixels, got {self.coarse_pnp!r}")
+        if not self.coarse_rank >= 0:
+            raise ValueError(f"coarse_rank: expected >= 0 pixels, got {self.coarse_rank!r}")
         if not self.fine_subpixel >= 0:
             raise ValueError(f"fine_subpixel: expected >= 0, got {self.fine_subpixel!r}")
         self.fine_verify = tuple(float(r) for r in self.fine_verify)

@@ -34,7 +34,7 @@ from ..ransac import pnp_ransac
 from ..render import render_depth
 from ._geometry import fine_grid, gather, image_rays, ray_depth
 from .attention import CoarseAttention
-from .coarse_pose import coarse_pnp
+from .coarse_pose import coarse_pnp, rank_by_pose
 from .config import ModelConfig
 from .encoders import ImageEncoder, PointEncoder
 from .geometric import lift_patches, lift_pixels
@@ -619,6 +619,33 @@ class ReferenceModel(nn.Module):
         else:
             patch_idx, node_idx = patch_pairs
             score = torch.gather(scores, 1, patch_idx * nc + node_idx)
+        seed = None
+        if verified is None and patch_pairs is None and cfg.coarse_pnp > 0:
+            # the 2-D counterpart of the verification: PnP-RANSAC on the coarse matches
+            seed = coarse_pnp(
+                scores.reshape(sim.shape),
+                e.nodes,
+                K.expand(b, 3, 3) if K.dim() == 2 else K,
+                image.shape[-1],
+                ImageEncoder.patch,
+                candidates=min(cfg.verify_candidates, scores.shape[1]),
+                threshold=cfg.coarse_pnp,
+                num_hypotheses=cfg.ransac_hypotheses,
+                generator=generator,
+            )
+            if cfg.coarse_rank > 0:  # the pairs its pose projects onto their patch first
+                patch_idx, node_idx, _ = rank_by_pose(
+                    scores.reshape(sim.shape),
+                    e.nodes,
+                    seed.R,
+                    seed.t,
+                    K.expand(b, 3, 3) if K.dim() == 2 else K,
+                    image.shape[-1],
+                    ImageEncoder.patch,
+                    num,
+                    cfg.coarse_rank,
+                )
+                score = torch.gather(scores, 1, patch_idx * nc + node_idx)
         corr, pixel_sets, point_sets = self._correspondences(e, patch_idx, node_idx, score)
         if cfg.subpixel:
             expected = subpixel_expectation(
@@ -640,19 +667,7 @@ class ReferenceModel(nn.Module):
         # otherwise PnP-RANSAC draws its own hypotheses
         pose_init, mask = None, None
         seeded = verified is not None
-        if verified is None and patch_pairs is None and cfg.coarse_pnp > 0:
-            # the 2-D counterpart of the verification: PnP-RANSAC on the coarse matches
-            seed = coarse_pnp(
-                scores.reshape(sim.shape),
-                e.nodes,
-                K.expand(b, 3, 3) if K.dim() == 2 else K,
-                image.shape[-1],
-                ImageEncoder.patch,
-                candidates=min(cfg.verify_candidates, scores.shape[1]),
-                threshold=cfg.coarse_pnp,
-                num_hypotheses=cfg.ransac_hypotheses,
-                generator=generator,
-            )
+        if seed is not None:
             pose_init, seeded = (seed.R, seed.t), True
         if verified is not None:
             pose_init = (verified.R, verified.t)
