@@ -30,6 +30,7 @@ from typing import Any
 import torch
 
 from diffreg_ops.models import ReferenceModel, evaluate, load_checkpoint, load_config
+from diffreg_ops.models.config import INFERENCE_KEYS
 from diffreg_ops.models.train import make_dataset
 
 
@@ -77,11 +78,15 @@ def main() -> None:
     ap.add_argument("--depth-scale", type=float, default=1.0, help="global depth factor")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
-    _, data_cfg, train_cfg = load_config(args.config)
+    model_cfg, data_cfg, train_cfg = load_config(args.config)
     if args.root:
         data_cfg.test_root = args.root
     data = make_dataset(data_cfg, "test")
     base, _ = load_checkpoint(args.checkpoint)
+    # as diffreg-ops eval: the architecture is the checkpoint's, how it runs the config's
+    base.config = dataclasses.replace(
+        base.config, **{k: getattr(model_cfg, k) for k in INFERENCE_KEYS}
+    )
     degraded = args.depth_error > 0 or args.depth_scale != 1.0
     if degraded and base.config.image_input != "rgbd":
         ap.error("--depth-error / --depth-scale need an RGB-D checkpoint")
