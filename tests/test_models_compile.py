@@ -76,7 +76,8 @@ def _check_training_step(
     want, gw = _step(model, model, args)
     assert float(want.pose_converged) > 0 and float(want.csd) > 0  # every term is live
     torch._dynamo.reset()
-    got, gg = _step(model, torch.compile(model, backend=backend), args)
+    with pytest.warns(UserWarning, match="aot_eager"):  # the inductor gradient's limitation
+        got, gg = _step(model, torch.compile(model, backend=backend), args)
     for name in ("loss", "coarse", "fine", "offset", "csd"):
         a, c = getattr(want, name), getattr(got, name)
         assert abs(float(a) - float(c)) <= rtol * abs(float(a)), (name, float(a), float(c))

@@ -18,6 +18,7 @@ never touched.
 
 from __future__ import annotations
 
+import warnings
 from typing import Any, NamedTuple
 
 import torch
@@ -373,6 +374,15 @@ class ReferenceModel(nn.Module):
         Raises:
             ShapeError: bad shapes.
         """
+        if torch.compiler.is_compiling():  # one graph break, before the work starts
+            warnings.warn(
+                "ReferenceModel.forward under torch.compile: with the inductor backend the "
+                "training step's losses equal eager's but its gradient does not (10-17 % of "
+                "its norm, measured in float64; docs/compile.rst, 'The reference model'); "
+                "compile it with backend='aot_eager', which is exact",
+                UserWarning,
+                stacklevel=2,
+            )
         cfg = self.config
         b = image.shape[0]
         if depth_gt is not None:
