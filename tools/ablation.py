@@ -1,10 +1,11 @@
 """The ablation table: each variant's RR with its interval, and its paired difference to the first.
 
-Each argument is ``NAME=CONFIG:CHECKPOINT``; every variant is evaluated on the same
-held-out pairs (``--test-root``) as ``diffreg-ops eval`` runs it, with ``--no-verify``
-(the learnt path) unless ``--verify``. It prints an rst table: RR with its bootstrap 95 %
-interval over pairs, IR, FMR, RRE, RTE, and RR minus the first variant's with a *paired*
-bootstrap interval (the same pairs drawn for both,
+Each argument is ``NAME=CONFIG:CHECKPOINT`` or ``NAME=CONFIG:CHECKPOINT@ROOT``; every variant
+is evaluated on the same held-out pairs (``--test-root``, or its own ``ROOT``: the same pairs
+in another rendering, e.g. at another resolution) as ``diffreg-ops eval`` runs it, with
+``--no-verify`` (the learnt path) unless ``--verify``. It prints an rst table: RR with its
+bootstrap 95 % interval over pairs, IR, FMR, RRE, RTE, and RR minus the first variant's
+with a *paired* bootstrap interval (the same pairs drawn for both,
 ``RegistrationEvaluator.registration_recall_difference``): an effect lies outside the
 noise when that interval excludes 0::
 
@@ -23,20 +24,21 @@ from diffreg_ops.models import evaluate_config
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("variants", nargs="+", help="NAME=CONFIG:CHECKPOINT, the baseline first")
+    ap.add_argument("variants", nargs="+", help="NAME=CONFIG:CHECKPOINT[@ROOT], the baseline first")
     ap.add_argument("--test-root", required=True, help="the held-out folder")
     ap.add_argument("--verify", action="store_true", help="keep the configs' 3-D verification")
     args = ap.parse_args()
     rows, base = [], None
     for spec in args.variants:
         name, _, paths = spec.partition("=")
+        paths, _, root = paths.partition("@")
         config, _, checkpoint = paths.partition(":")
         ev = evaluate_config(
             config,
             checkpoint,
             progress=False,
             verify=None if args.verify else False,
-            test_root=args.test_root,
+            test_root=root or args.test_root,
         )
         s = ev.summary()
         lo, hi = ev.registration_recall_interval()
