@@ -183,6 +183,34 @@ def test_csd_uses_the_learned_prior_on_the_image_latents(
     torch.testing.assert_close(latents, 2 * torch.nn.functional.avg_pool2d(image, 4) - 1)
 
 
+@pytest.mark.parametrize("jacobian", ["skip", "full"])
+def test_csd_jacobian_is_the_model_key(jacobian: str) -> None:
+    """``csd_jacobian`` reaches the CSD op, and "full" changes the gradient (the residual
+    goes through the prior's Jacobian; the logged value, 0.5 ||grad||^2, changes with it)."""
+    options = {**TINY, "per_patch": 4, "train_hypotheses": 64}
+    grads, losses = [], []
+    for jac in ("skip", jacobian):
+        torch.manual_seed(0)
+        cfg = ModelConfig(**options, alpha=0.0, beta=0.0, gamma=1.0, csd_prior="standin",
+                          csd_jacobian=jac)  # fmt: skip
+        model = ReferenceModel(cfg)
+        b = _batch()
+        out = model(
+            b.image, b.points, b.K, b.depth, b.R, b.t, generator=torch.Generator().manual_seed(0)
+        )
+        out.loss.backward()
+        assert model._csd[0].jacobian == jac and float(out.pose_converged) > 0
+        losses.append(float(out.csd))
+        used = [p.grad.flatten() for p in model.parameters() if p.grad is not None]
+        grads.append(torch.cat(used))
+    assert all(v > 0 and v < float("inf") for v in losses)
+    assert (losses[0] == losses[1]) == (jacobian == "skip")
+    same = torch.allclose(grads[0], grads[1])
+    assert same == (jacobian == "skip")
+    with pytest.raises(ValueError, match="csd_jacobian"):
+        ModelConfig(csd_jacobian="partial")
+
+
 def test_standin_prior_is_a_choice_and_inference_builds_no_prior() -> None:
     torch.manual_seed(0)
     options = {**TINY, "per_patch": 4, "train_hypotheses": 64}

@@ -18,6 +18,7 @@ else:  # pragma: no cover
     import tomli as tomllib
 
 from .._checks import check_choice
+from ..csd import Jacobian
 from ..pnp import Hessian
 
 __all__ = ["INFERENCE_KEYS", "ModelConfig"]
@@ -161,6 +162,9 @@ class ModelConfig:
             are made from the ground-truth depth). Training only.
         csd_t_range: CSD timestep range (fractions).
         csd_grad_clip: clamp of the CSD gradient entries (0: none).
+        csd_jacobian: :class:`~diffreg_ops.ControlSideScoreDistillation`'s ``jacobian``:
+            ``"skip"`` (score distillation: the residual is the depth map's gradient) or
+            ``"full"`` (the residual back-propagated through the prior onto the depth).
     """
 
     image_input: str = "rgb"
@@ -209,11 +213,13 @@ class ModelConfig:
     csd_prior: str = "learned"
     csd_t_range: tuple[float, float] = (0.02, 0.5)
     csd_grad_clip: float = 0.1
+    csd_jacobian: str = "skip"
 
     def __post_init__(self) -> None:
         check_choice(self.image_input, "image_input", ImageInput)
         check_choice(self.geometric_embedding, "geometric_embedding", GeometricEmbedding)
         check_choice(self.hessian, "hessian", Hessian)
+        check_choice(self.csd_jacobian, "csd_jacobian", Jacobian)
         check_choice(self.csd_prior, "csd_prior", CSDPrior)
         if not self.coarse_prior_sigma >= 0:
             raise ValueError(f"coarse_prior_sigma: expected >= 0, got {self.coarse_prior_sigma!r}")

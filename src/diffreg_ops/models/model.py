@@ -234,6 +234,7 @@ class ReferenceModel(nn.Module):
                     alphas,
                     t_range=cfg.csd_t_range,
                     grad_clip=cfg.csd_grad_clip if cfg.csd_grad_clip > 0 else None,
+                    jacobian=cfg.csd_jacobian,
                 ).to(device)
             )
         return self._csd[0]
