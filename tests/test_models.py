@@ -159,6 +159,31 @@ def csd_grads() -> tuple[ReferenceModel, torch.Tensor]:
     return model, out.pose_converged
 
 
+def test_training_step_handles_unconverged_poses_without_a_warning() -> None:
+    """The CSD term's bpnp runs 10 iterations and keeps RANSAC's pose where they do not
+    suffice, so bpnp's warning about zero gradients is not the user's concern there."""
+    import warnings
+
+    torch.manual_seed(0)
+    options = {**TINY, "per_patch": 4, "train_hypotheses": 64}
+    model = ReferenceModel(ModelConfig(**options, gamma=1.0, csd_prior="standin"))
+    b = _batch()
+    real = dro.bpnp
+    calls: list[int] = []
+
+    def few_iterations(*args, **kw):  # type: ignore[no-untyped-def]
+        calls.append(1)
+        return real(*args, **dict(kw, max_iters=1))  # surely unconverged
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", UserWarning)
+        with pytest.MonkeyPatch.context() as mp:
+            mp.setattr("diffreg_ops.models.model.bpnp", few_iterations)
+            out = model(b.image, b.points, b.K, b.depth, b.R, b.t,
+                        generator=torch.Generator().manual_seed(0))  # fmt: skip
+    assert calls and torch.isfinite(out.loss)
+
+
 def test_csd_alone_reaches_every_encoder_parameter(
     csd_grads: tuple[ReferenceModel, torch.Tensor],
 ) -> None:

@@ -522,15 +522,19 @@ class ReferenceModel(nn.Module):
         keep = (init.inliers & valid).to(x.dtype)
         w = corr.weight * keep
         w = w / w.detach().sum(1, keepdim=True).clamp_min(1e-12) * m
-        sol = bpnp(
-            x,
-            corr.pixels.expand(b, -1, -1),
-            K,
-            w,
-            pose_init=(init.R, init.t),
-            max_iters=10,
-            hessian=cfg.hessian,
-        )
+        with warnings.catch_warnings():
+            # a sample that runs out of its 10 iterations keeps RANSAC's pose below (``ok``):
+            # bpnp's warning about their zero gradient is for callers that do not check
+            warnings.filterwarnings("ignore", "bpnp: .* did not converge", UserWarning)
+            sol = bpnp(
+                x,
+                corr.pixels.expand(b, -1, -1),
+                K,
+                w,
+                pose_init=(init.R, init.t),
+                max_iters=10,
+                hessian=cfg.hessian,
+            )
         ok = sol.converged & init.converged & (keep.sum(1) >= 6)
         R = torch.where(ok[:, None, None], sol.R, init.R.detach())
         t = torch.where(ok[:, None], sol.t, init.t.detach())
