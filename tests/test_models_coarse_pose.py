@@ -194,6 +194,8 @@ def test_coarse_pnp_is_an_inference_key_that_must_be_non_negative() -> None:
     from diffreg_ops.models.config import INFERENCE_KEYS
 
     assert "coarse_pnp" in INFERENCE_KEYS and "subpixel" in INFERENCE_KEYS
+    run = ModelConfig(coarse_dim=16).with_inference_settings(ModelConfig(coarse_pnp=5.0))
+    assert run.coarse_dim == 16 and run.coarse_pnp == 5.0  # architecture kept, settings taken
     with pytest.raises(ValueError, match="coarse_pnp"):
         ModelConfig(coarse_pnp=-1.0)
     with pytest.raises(ValueError, match="fine_subpixel"):

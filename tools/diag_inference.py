@@ -30,7 +30,6 @@ from typing import Any
 import torch
 
 from diffreg_ops.models import ReferenceModel, evaluate, load_checkpoint, load_config
-from diffreg_ops.models.config import INFERENCE_KEYS
 from diffreg_ops.models.train import make_dataset
 
 
@@ -84,9 +83,7 @@ def main() -> None:
     data = make_dataset(data_cfg, "test")
     base, _ = load_checkpoint(args.checkpoint)
     # as diffreg-ops eval: the architecture is the checkpoint's, how it runs the config's
-    base.config = dataclasses.replace(
-        base.config, **{k: getattr(model_cfg, k) for k in INFERENCE_KEYS}
-    )
+    base.config = base.config.with_inference_settings(model_cfg)
     degraded = args.depth_error > 0 or args.depth_scale != 1.0
     if degraded and base.config.image_input != "rgbd":
         ap.error("--depth-error / --depth-scale need an RGB-D checkpoint")

@@ -8,7 +8,7 @@ it as a plain dict (:meth:`ModelConfig.to_dict`), so that a checkpoint loads wit
 from __future__ import annotations
 
 import sys
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 from typing import Any, Literal
 
@@ -239,6 +239,12 @@ class ModelConfig:
         if self.fine_verify and not self.coarse_verify > 0:
             raise ValueError("fine_verify: needs coarse_verify > 0 (it refits the verified motion)")
         self.csd_t_range = (float(self.csd_t_range[0]), float(self.csd_t_range[1]))
+
+    def with_inference_settings(self, source: ModelConfig) -> ModelConfig:
+        """This architecture, run as ``source`` runs: ``source``'s ``INFERENCE_KEYS``
+        replace this config's (what ``diffreg-ops eval`` does with a checkpoint's config
+        and the TOML's ``[model]``)."""
+        return replace(self, **{k: getattr(source, k) for k in INFERENCE_KEYS})
 
     @classmethod
     def from_dict(cls, values: dict[str, Any]) -> ModelConfig:

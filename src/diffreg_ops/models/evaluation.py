@@ -7,7 +7,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 import sys
 import time
 from pathlib import Path
@@ -23,7 +22,6 @@ from ..metrics import (
     relative_rotation_error,
     relative_translation_error,
 )
-from .config import INFERENCE_KEYS
 from .matching import patch_overlaps
 from .model import ReferenceModel
 from .train import PreparedPairs, load_checkpoint, load_config, make_dataset, resolve_device
@@ -172,9 +170,7 @@ def evaluate_config(
     model_cfg, data_cfg, train_cfg = load_config(config)
     model, _ = load_checkpoint(checkpoint)
     # the architecture is the checkpoint's; how it is run, the config's
-    model.config = dataclasses.replace(
-        model.config, **{k: getattr(model_cfg, k) for k in INFERENCE_KEYS}
-    )
+    model.config = model.config.with_inference_settings(model_cfg)
     if use_dct is None:
         use_dct = model_cfg.use_dct  # the config's inference switch (the no-DCT ablation)
     if prior_sigma is None:

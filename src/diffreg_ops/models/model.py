@@ -637,10 +637,11 @@ class ReferenceModel(nn.Module):
         seed = None
         if verified is None and patch_pairs is None and cfg.coarse_pnp > 0:
             # the 2-D counterpart of the verification: PnP-RANSAC on the coarse matches
+            Kb = K.expand(b, 3, 3) if K.dim() == 2 else K
             seed = coarse_pnp(
                 scores.reshape(sim.shape),
                 e.nodes,
-                K.expand(b, 3, 3) if K.dim() == 2 else K,
+                Kb,
                 image.shape[-1],
                 ImageEncoder.patch,
                 candidates=min(cfg.verify_candidates, scores.shape[1]),
@@ -654,7 +655,7 @@ class ReferenceModel(nn.Module):
                     e.nodes,
                     seed.R,
                     seed.t,
-                    K.expand(b, 3, 3) if K.dim() == 2 else K,
+                    Kb,
                     image.shape[-1],
                     ImageEncoder.patch,
                     num,
