@@ -256,3 +256,43 @@ def test_model_fine_verification_keeps_the_matches_that_agree_in_3d(
         {"image_input": "rgbd", "coarse_verify": 0.3, "fine_verify": [0.1, 0.05]}
     )
     assert c.fine_verify == (0.1, 0.05) and c.to_dict()["fine_verify"] == [0.1, 0.05]
+
+
+def test_model_verified_pose_rigid_is_the_refit_motion(monkeypatch: pytest.MonkeyPatch) -> None:
+    import diffreg_ops.models.model as model_module
+
+    torch.manual_seed(0)
+    cfg = {**TINY, "verify_candidates": 32, "verify_hypotheses": 64}
+    model = ReferenceModel(
+        ModelConfig(
+            image_input="rgbd",
+            coarse_verify=0.3,
+            fine_verify=(0.3, 0.1),
+            verified_pose="rigid",
+            **cfg,
+        )
+    ).eval()
+    b = _batch()
+    fits = []
+    monkeypatch.setattr(
+        model_module, "refit_rigid", lambda *a, **k: fits.append(refit_rigid(*a, **k)) or fits[-1]
+    )
+    solved = []
+    monkeypatch.setattr(model_module, "pnp_ransac", lambda *a, **k: solved.append(1))
+    reg = model.register(
+        b.image, b.points, b.K, b.depth, generator=torch.Generator().manual_seed(0)
+    )
+    R0, t0, kept = fits[0]
+    # the pose is the refit motion, its inliers the matches within the last radius; no PnP
+    assert reg.R is R0 and reg.t is t0 and reg.inliers is kept and not solved
+    assert bool(reg.converged.all()) and reg.converged.shape == (b.image.shape[0],)
+    # without the verification (--no-verify) the learnt path's PnP gives the pose again
+    monkeypatch.undo()
+    free = model.register(
+        b.image, b.points, b.K, b.depth, verify=False, generator=torch.Generator().manual_seed(0)
+    )
+    assert not torch.equal(free.R, reg.R)
+    with pytest.raises(ValueError, match="verified_pose"):
+        ModelConfig(image_input="rgbd", coarse_verify=0.3, verified_pose="rigid")
+    with pytest.raises(ValueError, match="verified_pose"):
+        ModelConfig(image_input="rgbd", verified_pose="kabsch")

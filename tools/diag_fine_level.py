@@ -7,6 +7,9 @@ On held-out or validation pairs, with the 3-D verification off (the learnt path:
   matched point), beside the error of the patch's centre pixel for the same points (what
   a fine level that knows nothing inside the patch would give), for the predicted patch
   pairs and for ground-truth ones (``--oracle-coarse`` pairs);
+* what the DCT offsets do to the predicted matches (the points whose pixel has depth): the
+  offsets' length, and the 3-D distance of the point from its pixel lifted with the true
+  depth under the true pose (IR's test, 5 cm) without and with the offset;
 * RR (bootstrap 95 % interval over pairs) of the coarse PnP's pose alone, of the full path,
   and of the full path with each fine match's pixel replaced by its point's true
   projection (an oracle of the fine level's precision, the same points kept)::
@@ -22,7 +25,7 @@ import dataclasses
 
 import torch
 
-from diffreg_ops.camera import project_points
+from diffreg_ops.camera import backproject_pixels, project_points
 from diffreg_ops.data.clouds import nearest_pixel_visibility
 from diffreg_ops.metrics import RegistrationEvaluator, registration_rmse
 from diffreg_ops.models import coarse_pnp, load_checkpoint, load_config, patch_centre_pixels
@@ -79,7 +82,7 @@ def main() -> None:
         ap.error("the config's coarse_pnp is 0: this diagnoses the coarse-PnP path")
     gen = torch.Generator().manual_seed(0)
     errors: dict[str, list[torch.Tensor]] = {
-        k: [] for k in ("fine", "centre", "o_fine", "o_centre")
+        k: [] for k in ("fine", "centre", "o_fine", "o_centre", "offset", "raw_3d", "dct_3d")
     }
     evs = {k: RegistrationEvaluator() for k in ("coarse PnP alone", "full path", "oracle pixels")}
     stride, patch = ImageEncoder.stride, ImageEncoder.patch
@@ -110,9 +113,18 @@ def main() -> None:
             pi, ni = top // nc, top % nc
             corr = _matches(model, e, pi, ni, torch.gather(flat, 1, top), args.subpixel)
             x, off = model._offsets(e, corr, b.points, b.K)
+            pix = corr.pixels.expand(n, -1, -1)
+            fine_depth = b.depth_gt[:, 0, ::stride, ::stride]
+            u = (pix[..., 0] / stride).round().long()
+            v = (pix[..., 1] / stride).round().long()
+            z = fine_depth[torch.arange(n)[:, None], v, u]
+            lifted = backproject_pixels(pix, z, b.K, b.R, b.t)
+            has = z > 0
+            errors["offset"].append(off.norm(dim=-1)[has])
+            errors["raw_3d"].append((x - lifted).norm(dim=-1)[has])
+            errors["dct_3d"].append((x + off - lifted).norm(dim=-1)[has])
             if cfg.use_dct:
                 x = x + off
-            pix = corr.pixels.expand(n, -1, -1)
             truth, _ = project_points(x, b.K, b.R, b.t)
             full = pnp_ransac(
                 x,
@@ -156,6 +168,14 @@ def main() -> None:
     print(f"  predicted pairs, patch centre    {_quantiles(err['centre'])}")
     print(f"  ground-truth pairs, fine match   {_quantiles(err['o_fine'])}")
     print(f"  ground-truth pairs, patch centre {_quantiles(err['o_centre'])}")
+    def _metres(x: torch.Tensor) -> str:
+        q = (100 * torch.quantile(x, torch.tensor([0.25, 0.5, 0.75]))).tolist()
+        return f"{q[0]:5.1f} {q[1]:5.1f} {q[2]:5.1f}   <5 cm {100 * (x < 0.05).float().mean():4.1f} %"
+
+    print("DCT on the predicted matches (cm): quartiles")
+    print(f"  offset length                    {_metres(err['offset'])}")
+    print(f"  point to lifted pixel, raw       {_metres(err['raw_3d'])}")
+    print(f"  point to lifted pixel, with DCT  {_metres(err['dct_3d'])}")
     for name, ev in evs.items():
         rr = ev.summary().registration_recall
         low, high = ev.registration_recall_interval()

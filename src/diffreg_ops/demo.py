@@ -4,11 +4,12 @@ It renders synthetic image / point cloud pairs (:class:`~diffreg_ops.data.Synthe
 scenes held out from training), registers them with the reference model's shipped
 checkpoint (:func:`~diffreg_ops.models.load_pretrained`: coarse matching verified with the
 image's depth, fine matching, DCT offsets, the verified motion refit on the fine matches
-that agree with it in 3-D, :func:`~diffreg_ops.pnp_ransac` with :func:`~diffreg_ops.bpnp`
-refinement), prints IR / FMR / RR / RRE / RTE and the time, and
+that agree with it in 3-D, which is the pose: ``verified_pose = "rigid"``; a config without
+the verification gives the pose by :func:`~diffreg_ops.pnp_ransac` with
+:func:`~diffreg_ops.bpnp` refinement), prints IR / FMR / RR / RRE / RTE and the time, and
 writes a picture like the paper's qualitative figure, one row per pair: the image and the
-cloud side by side with the correspondences the pose was fitted to (the PnP inliers; green
-within 5 cm under the ground truth, red otherwise), and the cloud projected under the
+cloud side by side with the correspondences the pose was fitted to (the inliers of the fit;
+green within 5 cm under the ground truth, red otherwise), and the cloud projected under the
 predicted pose over the image. :func:`demo_figure` labels it for a reader who has not read
 this: a heading that says what the model saw (RGB-D or RGB), a title over every panel, each
 pair's RMSE, and a legend of the colours.
@@ -235,7 +236,7 @@ def demo_figure(
     # legend: a swatch of each line colour, then the depth colours of the cloud
     x, yl = pad, y + pad
     for colour, text in (
-        (GREEN, "a pixel-point match the pose was fitted to (PnP inlier), correct: within 5 cm"),
+        (GREEN, "a pixel-point match the pose was fitted to (an inlier), correct: within 5 cm"),
         (
             RED,
             "such a match off by more than 5 cm under the true pose, or at a pixel with no depth",
@@ -275,7 +276,7 @@ def run_demo(
     Returns:
         ``ir``, ``fmr``, ``rr``, ``rre_deg``, ``rte_m`` (means over the pairs; RRE / RTE over
         the registered ones, NaN if none), ``converged`` (fraction), ``seconds``; with
-        ``out``, also ``inliers_correct``: the share of the first pair's PnP inliers
+        ``out``, also ``inliers_correct``: the share of the first pair's inliers
         (the correspondences drawn in the figure) within 5 cm.
 
     Raises:
@@ -353,7 +354,7 @@ def run_demo(
             captions.append(
                 f"pair {i}: RMSE {100 * float(rmse[i]):.1f} cm ({verdict}: < 10 cm), "
                 f"RRE {float(rre[i]):.2f} deg, RTE {100 * float(rte[i]):.1f} cm; "
-                f"{int(used.sum())} PnP inliers, {100 * share:.0f} % of them correct"
+                f"{int(used.sum())} inliers, {100 * share:.0f} % of them correct"
             )
         heading = f"diffreg-ops demo. The model saw {seen}, and the point cloud"
         figure = demo_figure(rows, captions, heading)
@@ -371,8 +372,11 @@ def run_demo(
         print("  depth (one rigid motion of the patch pairs) -> fine matching -> DCT ->")
         if cfg.fine_verify:
             radii = ", ".join(f"{100 * r:g}" for r in cfg.fine_verify)
-            print(f"  the motion refit on the fine matches within {radii} cm in 3-D -> bpnp")
-            print(f"  refinement from it on those within {cfg.verify_threshold:g} px")
+            print(f"  the motion refit on the fine matches within {radii} cm in 3-D")
+            if cfg.verified_pose == "rigid":
+                print("  (the refit motion is the pose)")
+            else:
+                print(f"  -> bpnp refinement from it on those within {cfg.verify_threshold:g} px")
         else:
             print(f"  bpnp refinement from it on the matches within {cfg.verify_threshold:g} px")
     else:
@@ -390,7 +394,7 @@ def run_demo(
         )
     if out is not None:
         print(
-            f"  figure: {out} (a row per pair; pair 0: the {int(reg.inliers[0].sum())} PnP "
+            f"  figure: {out} (a row per pair; pair 0: the {int(reg.inliers[0].sum())} "
             f"inliers, {100 * res['inliers_correct']:.0f} % of them within 5 cm: green)"
         )
     print(f"  time: {res['seconds']:.2f} s (data {t_data:.2f} s, registration {t_reg:.2f} s)")

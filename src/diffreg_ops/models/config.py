@@ -55,6 +55,7 @@ INFERENCE_KEYS = (
     "verify_hypotheses",
     "verify_threshold",
     "fine_verify",
+    "verified_pose",
     "coarse_pnp",
     "coarse_rank",
     "subpixel",
@@ -66,6 +67,7 @@ INFERENCE_KEYS = (
 ImageInput = Literal["rgb", "rgbd"]
 CSDPrior = Literal["learned", "standin"]
 GeometricEmbedding = Literal["distance", "offset"]
+VerifiedPose = Literal["bpnp", "rigid"]
 
 
 @dataclass
@@ -118,6 +120,12 @@ class ModelConfig:
             verified motion is refit on the fine matches whose depth-lifted pixels it maps
             within each radius in turn, and BPnP refines from that motion on the matches
             within the last radius (and ``verify_threshold`` pixels); ``()``: off.
+        verified_pose: inference, with ``fine_verify`` only: the registered pose.
+            ``"bpnp"``: BPnP's refinement from the refit motion (on the fine matches within
+            the last radius and ``verify_threshold`` pixels); ``"rigid"``: the refit motion
+            itself (its inliers are the matches within the last radius). BPnP on those
+            pixels, a few pixels off, was measured to move the refit motion away from the
+            truth (docs/models.rst).
         coarse_pnp: inference: pixels, the inlier threshold of PnP-RANSAC on the coarse
             matches (:func:`~diffreg_ops.models.coarse_pnp`: the ``verify_candidates``
             best patch pairs as 2-D / 3-D matches, each image patch's centre pixel to its
@@ -190,6 +198,7 @@ class ModelConfig:
     verify_hypotheses: int = 1024
     verify_threshold: float = 4.0
     fine_verify: tuple[float, ...] = ()
+    verified_pose: str = "bpnp"
     coarse_pnp: float = 0.0
     coarse_rank: float = 0.0
     subpixel: bool = False
@@ -221,6 +230,7 @@ class ModelConfig:
         check_choice(self.hessian, "hessian", Hessian)
         check_choice(self.csd_jacobian, "csd_jacobian", Jacobian)
         check_choice(self.csd_prior, "csd_prior", CSDPrior)
+        check_choice(self.verified_pose, "verified_pose", VerifiedPose)
         if not self.coarse_prior_sigma >= 0:
             raise ValueError(f"coarse_prior_sigma: expected >= 0, got {self.coarse_prior_sigma!r}")
         if not self.coarse_verify >= 0:
@@ -238,6 +248,8 @@ class ModelConfig:
             raise ValueError(f"fine_verify: expected positive radii, got {self.fine_verify!r}")
         if self.fine_verify and not self.coarse_verify > 0:
             raise ValueError("fine_verify: needs coarse_verify > 0 (it refits the verified motion)")
+        if self.verified_pose == "rigid" and not self.fine_verify:
+            raise ValueError("verified_pose: 'rigid' needs fine_verify (the motion it refits)")
         self.csd_t_range = (float(self.csd_t_range[0]), float(self.csd_t_range[1]))
 
     def with_inference_settings(self, source: ModelConfig) -> ModelConfig:

@@ -696,6 +696,19 @@ class ReferenceModel(nn.Module):
                     x.detach(), lifted, *pose_init, cfg.fine_verify, valid=z > 0
                 )
                 pose_init = (R0, t0)
+                if cfg.verified_pose == "rigid":
+                    return Registration(
+                        R0,
+                        t0,
+                        x,
+                        corr.pixels,
+                        corr.weight,
+                        mask,
+                        torch.ones(b, dtype=torch.bool, device=x.device),
+                        patch_idx,
+                        node_idx,
+                        e.groups,
+                    )
         sol = pnp_ransac(
             x,
             pixels,
