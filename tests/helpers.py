@@ -1,13 +1,17 @@
 """Test helpers: a gradcheck wrapper, comparison tolerances per dtype, exact ray casts, the
-examples of the docs."""
+examples of the docs, a counter of host synchronisations."""
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections import Counter
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import contextmanager
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
+from torch.utils._python_dispatch import TorchDispatchMode
 
 from diffreg_ops.data import SyntheticScene
 
@@ -49,3 +53,56 @@ def docs_example(page: str, section: str) -> str:
             break
         code.append(line[4:])
     return "\n".join(code)
+
+
+class SyncCounter(TorchDispatchMode):
+    """Counts the ops that synchronise a CUDA device with the host: ``.item()`` /
+    ``bool()`` / ``float()`` (``_local_scalar_dense``), ``torch.equal``, ``nonzero``,
+    ``masked_select`` and boolean-mask indexing; ``Tensor.tolist``, ``.cpu`` and ``.numpy``
+    are counted by :func:`count_syncs` (they do not dispatch an op on a CPU tensor)."""
+
+    OPS = (
+        "aten._local_scalar_dense",
+        "aten.equal",
+        "aten.nonzero",
+        "aten.is_nonzero",
+        "aten.masked_select",
+    )
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.counts: Counter[str] = Counter()
+
+    def __torch_dispatch__(self, func: Any, types: Any, args: Any = (), kwargs: Any = None) -> Any:
+        name = str(func.overloadpacket)
+        if name.startswith(self.OPS):
+            self.counts[name] += 1
+        elif name == "aten.index" and any(
+            isinstance(i, torch.Tensor) and i.dtype == torch.bool for i in args[1] if i is not None
+        ):
+            self.counts["boolean-mask indexing"] += 1
+        return func(*args, **(kwargs or {}))
+
+
+@contextmanager
+def count_syncs() -> Iterator[Counter[str]]:
+    counts: Counter[str] = Counter()
+    originals = {name: getattr(torch.Tensor, name) for name in ("tolist", "cpu", "numpy")}
+
+    def wrap(name: str) -> Callable[..., Any]:
+        def counted(self: torch.Tensor, *args: Any, **kwargs: Any) -> Any:
+            counts[f"Tensor.{name}"] += 1
+            return originals[name](self, *args, **kwargs)
+
+        return counted
+
+    mode = SyncCounter()
+    try:
+        for name in originals:
+            setattr(torch.Tensor, name, wrap(name))
+        with mode:
+            yield counts
+    finally:
+        for name, fn in originals.items():
+            setattr(torch.Tensor, name, fn)
+        counts.update(mode.counts)

@@ -1,4 +1,5 @@
-"""The reference model under torch.compile: the training step and ``register`` equal eager.
+"""The reference model under torch.compile: the training step and ``register`` equal eager;
+and its host synchronisations.
 
 The model's graph holds every layer of the library (encoders, circle losses, DCT, PnP-RANSAC,
 BPnP, render, CSD with the stand-in prior), so this is where layers meet inside one
@@ -23,6 +24,8 @@ from diffreg_ops.data import SyntheticPairs
 from diffreg_ops.models import ReferenceModel, farthest_point_sampling
 from diffreg_ops.models._geometry import gather
 from diffreg_ops.models.train import PreparedPairs, load_pretrained
+
+from .helpers import count_syncs
 
 heavy_compile = pytest.mark.skipif(
     os.environ.get("DIFFREG_OPS_COMPILE_TESTS") != "1",
@@ -95,6 +98,41 @@ def _check_register(backend: str, dtype: torch.dtype, rtol: float) -> None:
     assert torch.equal(want.pixels, got.pixels)
     torch.testing.assert_close(got.R, want.R, rtol=rtol, atol=rtol)
     torch.testing.assert_close(got.t, want.t, rtol=rtol, atol=rtol)
+
+
+def _model_syncs(B: int) -> dict[str, Any]:
+    """Host reads of the shipped model's calls on ``B`` pairs: {call: Counter}."""
+    model, args = _model()
+    args = [a[:B] for a in args]
+    gen = lambda: torch.Generator().manual_seed(0)
+    out: dict[str, Any] = {}
+    model.eval()
+    for name, verify in (("register", None), ("register, verify=False", False)):
+        model.register(*args[:4], verify=verify, generator=gen())  # warm-up
+        with count_syncs() as out[name]:
+            model.register(*args[:4], verify=verify, generator=gen())
+    model.train()
+    model(*args, generator=gen())  # warm-up
+    with count_syncs() as out["training forward"]:
+        loss = model(*args, generator=gen()).loss
+    with count_syncs() as out["training backward"]:
+        loss.backward()
+    return out
+
+
+def test_host_synchronisations_of_the_model() -> None:
+    """docs/compile.rst's counts: the verified ``register`` reads the host once (the lifted
+    pixels' counts); elsewhere only the solvers' per-iteration stop test
+    (``aten.is_nonzero``, one per LM iteration of the slowest sample) depends on the batch;
+    the backward reads nothing."""
+    one, two = _model_syncs(1), _model_syncs(2)
+    for counts in (one, two):
+        assert counts["register"] == {"Tensor.tolist": 1}
+        assert sum(counts["training backward"].values()) == 0
+    for name, fixed in (("register, verify=False", 9), ("training forward", 12)):
+        for counts in (one, two):
+            c = counts[name]
+            assert sum(c.values()) - c["aten.is_nonzero"] == fixed, (name, c)
 
 
 def test_training_step_compiled_aot_eager() -> None:

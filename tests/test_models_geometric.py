@@ -16,6 +16,7 @@ from diffreg_ops.models import (
     lift_pixels,
 )
 
+from .helpers import count_syncs
 from .test_models import TINY, _batch
 
 K1 = torch.tensor([[[20.0, 0, 7.5], [0, 20, 7.5], [0, 0, 1]]])
@@ -65,6 +66,17 @@ def test_lift_pixels_lies_on_the_valid_pixels_and_is_deterministic() -> None:
     assert bool((lift_pixels(torch.zeros(1, 1, 16, 16), K1, 5) == 0).all())
     with pytest.raises(ValueError, match="num"):
         lift_pixels(depth, K, 0)
+
+
+@pytest.mark.parametrize("batch", [1, 4])
+def test_lift_pixels_reads_the_host_once_per_batch(batch: int) -> None:
+    depth = 1.0 + torch.rand(batch, 1, 16, 16, generator=torch.Generator().manual_seed(0))
+    depth[0] = 0.0  # one image without depth, one with fewer valid pixels than draws
+    if batch > 1:
+        depth[1, :, 2:] = 0.0
+    with count_syncs() as c:
+        lift_pixels(depth, K1.expand(batch, 3, 3), 20, generator=torch.Generator())
+    assert c == {"Tensor.tolist": 1}
 
 
 def test_distance_embedding_is_invariant_to_rigid_motion() -> None:

@@ -13,6 +13,7 @@ from diffreg_ops import (
     ShapeError,
     axis_angle_to_matrix,
     backproject_pixels,
+    project_points,
     rotation_angle_between,
 )
 from diffreg_ops.models import (
@@ -292,7 +293,21 @@ def test_model_verified_pose_rigid_is_the_refit_motion(monkeypatch: pytest.Monke
         b.image, b.points, b.K, b.depth, verify=False, generator=torch.Generator().manual_seed(0)
     )
     assert not torch.equal(free.R, reg.R)
-    with pytest.raises(ValueError, match="verified_pose"):
-        ModelConfig(image_input="rgbd", coarse_verify=0.3, verified_pose="rigid")
+    # with the coarse verification alone, the verified motion is the pose
+    coarse_only = ReferenceModel(dataclasses.replace(model.config, fine_verify=())).eval()
+    coarse_only.load_state_dict(model.state_dict())
+    verified = []
+    monkeypatch.setattr(
+        model_module,
+        "verify_patch_pairs",
+        lambda *a, **k: verified.append(verify_patch_pairs(*a, **k)) or verified[-1],
+    )
+    reg = coarse_only.register(
+        b.image, b.points, b.K, b.depth, generator=torch.Generator().manual_seed(0)
+    )
+    assert reg.R is verified[0].R and reg.t is verified[0].t
+    uv, z = project_points(reg.points_3d, b.K, reg.R, reg.t)
+    near = (uv - reg.pixels).norm(dim=-1) < coarse_only.config.verify_threshold
+    assert torch.equal(reg.inliers, near & (z > 0)) and bool(reg.inliers.any())
     with pytest.raises(ValueError, match="verified_pose"):
         ModelConfig(image_input="rgbd", verified_pose="kabsch")

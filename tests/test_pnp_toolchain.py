@@ -10,20 +10,18 @@ inductor against eager at B=16, N=1000. The compiled functions are made once per
 from __future__ import annotations
 
 import warnings
-from collections import Counter
 from collections.abc import Callable, Iterator
-from contextlib import contextmanager
 from typing import Any
 from unittest import mock
 
 import pytest
 import torch
 from torch._dynamo.utils import counters
-from torch.utils._python_dispatch import TorchDispatchMode
 
 import diffreg_ops as dro
 from diffreg_ops import _pnp_solver as solver
 
+from .helpers import count_syncs
 from .test_pnp import make_problem
 from .test_ransac import with_outliers
 
@@ -308,53 +306,6 @@ def test_autocast_bfloat16(dtype: torch.dtype) -> None:
 
 
 # ------------------------------------------------------------------ host synchronisations
-
-
-class SyncCounter(TorchDispatchMode):
-    """Counts the ops that synchronise a CUDA device with the host: ``.item()`` /
-    ``bool()`` / ``float()`` (``_local_scalar_dense``), ``torch.equal``, ``nonzero`` and
-    boolean-mask indexing; ``Tensor.tolist`` and ``.cpu`` are counted by :func:`count_syncs`
-    (they do not dispatch an op on a CPU tensor)."""
-
-    OPS = ("aten._local_scalar_dense", "aten.equal", "aten.nonzero", "aten.is_nonzero")
-
-    def __init__(self) -> None:
-        super().__init__()
-        self.counts: Counter[str] = Counter()
-
-    def __torch_dispatch__(self, func: Any, types: Any, args: Any = (), kwargs: Any = None) -> Any:
-        name = str(func.overloadpacket)
-        if name.startswith(self.OPS):
-            self.counts[name] += 1
-        elif name == "aten.index" and any(
-            isinstance(i, torch.Tensor) and i.dtype == torch.bool for i in args[1] if i is not None
-        ):
-            self.counts["boolean-mask indexing"] += 1
-        return func(*args, **(kwargs or {}))
-
-
-@contextmanager
-def count_syncs() -> Iterator[Counter[str]]:
-    counts: Counter[str] = Counter()
-    originals = {name: getattr(torch.Tensor, name) for name in ("tolist", "cpu", "numpy")}
-
-    def wrap(name: str) -> Callable[..., Any]:
-        def counted(self: torch.Tensor, *args: Any, **kwargs: Any) -> Any:
-            counts[f"Tensor.{name}"] += 1
-            return originals[name](self, *args, **kwargs)
-
-        return counted
-
-    mode = SyncCounter()
-    try:
-        for name in originals:
-            setattr(torch.Tensor, name, wrap(name))
-        with mode:
-            yield counts
-    finally:
-        for name, fn in originals.items():
-            setattr(torch.Tensor, name, fn)
-        counts.update(mode.counts)
 
 
 def _bpnp_syncs(B: int, N: int, seed: int = 0) -> tuple[int, int, int]:

@@ -15,10 +15,11 @@ from typing import Any
 import pytest
 import torch
 from torch.func import grad, jacfwd, jacrev, vmap
-from torch.utils._python_dispatch import TorchDispatchMode
 
 import diffreg_ops as dro
 from diffreg_ops import _morphology as mo
+
+from .helpers import count_syncs
 
 F64 = torch.float64
 heavy_compile = pytest.mark.skipif(
@@ -384,37 +385,14 @@ def test_half_precision_depths_keep_their_pixels(dtype: torch.dtype) -> None:
 
 # ---------------------------------------------------------------- host synchronisations
 
-_ATEN = torch.ops.aten
-_SYNCS = {
-    _ATEN._local_scalar_dense.default,  # .item(), bool(), int(), float()
-    _ATEN.is_nonzero.default,
-    _ATEN.nonzero.default,
-    _ATEN.masked_select.default,
-}
-
-
-class _SyncCounter(TorchDispatchMode):
-    """Counts the ops that wait for the device: scalar reads, nonzero, boolean indexing."""
-
-    def __init__(self) -> None:
-        super().__init__()
-        self.count = 0
-
-    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
-        bool_index = func is _ATEN.index.Tensor and any(
-            isinstance(i, torch.Tensor) and i.dtype == torch.bool for i in args[1] if i is not None
-        )
-        self.count += func in _SYNCS or bool_index
-        return func(*args, **(kwargs or {}))
-
 
 def _syncs(fn: Callable[[], torch.Tensor]) -> tuple[int, int]:
     fn()  # warm the host-side caches (thresholds rounded to the dtype)
-    with _SyncCounter() as fwd:
+    with count_syncs() as fwd:
         out = fn()
-    with _SyncCounter() as bwd:
+    with count_syncs() as bwd:
         out.float().sum().backward()
-    return fwd.count, bwd.count
+    return sum(fwd.values()), sum(bwd.values())
 
 
 def _sync_cases(N: int, B: int) -> dict[str, tuple[Callable[[], torch.Tensor], tuple[int, int]]]:
@@ -459,7 +437,7 @@ def test_reflect_fold_equals_the_padding_adjoint(H: int, W: int, r: int) -> None
     CUDA), to round-off."""
     x = torch.randn(2, H, W, dtype=F64)
     g = torch.randn(2, H + 2 * r, W + 2 * r, dtype=F64)
-    ref = _ATEN.reflection_pad2d_backward(g[:, None], x[:, None], [r] * 4)[:, 0]
+    ref = torch.ops.aten.reflection_pad2d_backward(g[:, None], x[:, None], [r] * 4)[:, 0]
     torch.testing.assert_close(mo.fold_reflect101(g, x, r), ref, rtol=1e-15, atol=1e-15)
 
 

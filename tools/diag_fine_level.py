@@ -168,9 +168,12 @@ def main() -> None:
     print(f"  predicted pairs, patch centre    {_quantiles(err['centre'])}")
     print(f"  ground-truth pairs, fine match   {_quantiles(err['o_fine'])}")
     print(f"  ground-truth pairs, patch centre {_quantiles(err['o_centre'])}")
+
     def _metres(x: torch.Tensor) -> str:
         q = (100 * torch.quantile(x, torch.tensor([0.25, 0.5, 0.75]))).tolist()
-        return f"{q[0]:5.1f} {q[1]:5.1f} {q[2]:5.1f}   <5 cm {100 * (x < 0.05).float().mean():4.1f} %"
+        return (
+            f"{q[0]:5.1f} {q[1]:5.1f} {q[2]:5.1f}   <5 cm {100 * (x < 0.05).float().mean():4.1f} %"
+        )
 
     print("DCT on the predicted matches (cm): quartiles")
     print(f"  offset length                    {_metres(err['offset'])}")

@@ -773,19 +773,23 @@ def stage_fill(radius: int) -> BandFn:
     return fn
 
 
-def dilation_stages(kernel: Tensor, then_square: int, border: str) -> list[Stage]:
-    """Dilation by ``kernel`` (a ``(k, k)`` bool tensor), then (``then_square``) a full square
+def dilation_stages(kernel: Sequence[Sequence[bool]], then_square: int, border: str) -> list[Stage]:
+    """Dilation by ``kernel`` (a ``(k, k)`` structuring element as nested host booleans, so
+    that planning reads nothing from a device), then (``then_square``) a full square
     dilation of that radius, fused into one stage where the two compose exactly (diamonds
     and squares)."""
-    k = kernel.shape[0]
-    r = k // 2
-    i = torch.arange(-r, r + 1).abs()
-    diamond = bool(torch.equal(kernel.cpu(), i[:, None] + i[None, :] <= r))
+    r = len(kernel) // 2
+    rows = [[bool(v) for v in row] for row in kernel]
+    diamond = all(
+        rows[i][j] == (abs(i - r) + abs(j - r) <= r)
+        for i in range(2 * r + 1)
+        for j in range(2 * r + 1)
+    )
     if r and diamond:
         return [Stage(stage_dilate_diamond(r, then_square), r + then_square, border)]
-    if r and bool(kernel.all()):
+    if r and all(all(row) for row in rows):
         return [Stage(stage_square(True, r + then_square), r + then_square, border)]
-    stages = [Stage(stage_kernel(True, kernel_runs(kernel.tolist()), r), r, border)]
+    stages = [Stage(stage_kernel(True, kernel_runs(rows), r), r, border)]
     if then_square:
         stages.append(Stage(stage_square(True, then_square), then_square, border))
     return stages

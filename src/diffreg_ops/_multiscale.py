@@ -10,6 +10,7 @@ pixels, the median replicates); masks use ``torch.where``, simpler than exact bl
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Any, NamedTuple
 
 import torch
@@ -44,7 +45,7 @@ class _Filters:
         mo.run_stage(self.frame, stage, self.a, self.b, self.domain)
         return self.frame.interior(self.b).clone()
 
-    def dilate(self, v: Tensor, kernel: Tensor) -> Tensor:
+    def dilate(self, v: Tensor, kernel: Sequence[Sequence[bool]]) -> Tensor:
         for stage in mo.dilation_stages(kernel, 0, "lo"):
             v = self.run(stage, v)
         return v
@@ -69,7 +70,7 @@ def _top_mask(valid: Tensor) -> tuple[Tensor, Tensor]:
 def select(
     depth: Tensor,
     max_depth: float,
-    kernels: tuple[Tensor, Tensor, Tensor],
+    kernels: tuple[Sequence[Sequence[bool]], ...],
     bins: tuple[float, float],
     extrapolate: bool,
     track: bool,
@@ -89,7 +90,7 @@ def select(
         s1, dom = codec.keys, codec.domain
     else:
         s1, dom = inverted, fdom
-    pad = max(k.shape[0] // 2 for k in kernels)
+    pad = max(len(k) // 2 for k in kernels)
     f = _Filters(s1, dom, pad)
     zero = torch.full_like(s1, dom.zero)
 

@@ -195,10 +195,19 @@ def _check_kernel(kernel: object) -> tuple[str, int] | tuple[tuple[int, ...], ..
     return tuple(tuple(int(v) for v in row) for row in k.tolist())
 
 
-def _kernel_mask(kernel: tuple[str, int] | tuple[tuple[int, ...], ...]) -> torch.Tensor:
-    if isinstance(kernel[0], str):
-        return structuring_element(kernel[0], int(kernel[1]))
-    return torch.tensor(kernel, dtype=torch.bool)
+def _kernel_rows(
+    kernel: tuple[str, int] | tuple[tuple[int, ...], ...],
+) -> tuple[tuple[bool, ...], ...]:
+    """The checked kernel as nested host booleans (what the morphology plans with)."""
+    if not isinstance(kernel[0], str):
+        return tuple(tuple(bool(v) for v in row) for row in kernel)
+    shape, r = kernel[0], int(kernel[1]) // 2
+    span = range(-r, r + 1)
+    if shape == "diamond":
+        return tuple(tuple(abs(i) + abs(j) <= r for j in span) for i in span)
+    if shape == "cross":
+        return tuple(tuple(i == 0 or j == 0 for j in span) for i in span)
+    return tuple(tuple(True for _ in span) for _ in span)
 
 
 def _check_options(
@@ -263,7 +272,7 @@ def _stages(opts: _Options, final: bool) -> tuple[list[mo.Stage], mo.Stage, mo.S
     """(stages up to the fill, the median, the blur (with the final inversion when
     ``final``; None for no blur, and for the bilateral blur of the tracked path), the
     extrapolation's border)."""
-    kernel = _kernel_mask(opts.kernel)
+    kernel = _kernel_rows(opts.kernel)
     if opts.preset in ("freereg", "ip_basic"):
         pre = [
             *mo.dilation_stages(kernel, 2, "lo"),

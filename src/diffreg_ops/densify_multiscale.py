@@ -25,7 +25,7 @@ from .densify import (
     _check_depth,
     _check_kernel,
     _Densifier,
-    _kernel_mask,
+    _kernel_rows,
     _positive,
     _route,
 )
@@ -85,8 +85,8 @@ def _check_multiscale_options(
 
 
 def _multiscale_select(depth: torch.Tensor, opts: _MultiscaleOptions, track: bool) -> ms.Selected:
-    kernels = tuple(_kernel_mask(k) for k in (opts.kernel_near, opts.kernel_med, opts.kernel_far))
-    return ms.select(depth, opts.max_depth, kernels, opts.bins, opts.extrapolate, track)  # type: ignore[arg-type]
+    kernels = tuple(_kernel_rows(k) for k in (opts.kernel_near, opts.kernel_med, opts.kernel_far))
+    return ms.select(depth, opts.max_depth, kernels, opts.bins, opts.extrapolate, track)
 
 
 class _MultiscaleSelected(torch.autograd.Function):

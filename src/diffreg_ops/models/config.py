@@ -120,12 +120,14 @@ class ModelConfig:
             verified motion is refit on the fine matches whose depth-lifted pixels it maps
             within each radius in turn, and BPnP refines from that motion on the matches
             within the last radius (and ``verify_threshold`` pixels); ``()``: off.
-        verified_pose: inference, with ``fine_verify`` only: the registered pose.
-            ``"bpnp"``: BPnP's refinement from the refit motion (on the fine matches within
-            the last radius and ``verify_threshold`` pixels); ``"rigid"``: the refit motion
-            itself (its inliers are the matches within the last radius). BPnP on those
-            pixels, a few pixels off, was measured to move the refit motion away from the
-            truth (docs/models.rst).
+        verified_pose: inference, with ``coarse_verify``: the registered pose.
+            ``"bpnp"``: BPnP's refinement from the verified motion (refit by
+            ``fine_verify`` if given) on the fine matches it reprojects within
+            ``verify_threshold`` pixels (and, with ``fine_verify``, that lie within its
+            last radius); ``"rigid"``: that motion itself, whose inliers are the same
+            matches. BPnP on those pixels, a few pixels off, was measured to move the
+            refit motion away from the truth (docs/models.rst). Without the verification
+            (``coarse_verify = 0`` or ``verify=False``) the key does nothing.
         coarse_pnp: inference: pixels, the inlier threshold of PnP-RANSAC on the coarse
             matches (:func:`~diffreg_ops.models.coarse_pnp`: the ``verify_candidates``
             best patch pairs as 2-D / 3-D matches, each image patch's centre pixel to its
@@ -248,8 +250,6 @@ class ModelConfig:
             raise ValueError(f"fine_verify: expected positive radii, got {self.fine_verify!r}")
         if self.fine_verify and not self.coarse_verify > 0:
             raise ValueError("fine_verify: needs coarse_verify > 0 (it refits the verified motion)")
-        if self.verified_pose == "rigid" and not self.fine_verify:
-            raise ValueError("verified_pose: 'rigid' needs fine_verify (the motion it refits)")
         self.csd_t_range = (float(self.csd_t_range[0]), float(self.csd_t_range[1]))
 
     def with_inference_settings(self, source: ModelConfig) -> ModelConfig:

@@ -124,16 +124,16 @@ def lift_pixels(
     pts = _camera_points(depth, K, stride).flatten(1, 2)  # (B, Q, 3)
     z = pts[..., 2]
     weight = torch.where(z > 0, z.square(), torch.zeros_like(z))
-    count = (z > 0).sum(1)
+    counts = (z > 0).sum(1).tolist()  # one host read for the batch
     out = []
-    for i in range(pts.shape[0]):  # per image: the number of valid pixels differs
-        if count[i] == 0:
+    for i, count in enumerate(counts):  # per image: the number of valid pixels differs
+        if count == 0:
             out.append(pts.new_zeros(num, 3))
             continue
         w = weight[i].float()
         if generator is not None:  # draw where the generator lives
             w = w.to(generator.device)
-        idx = torch.multinomial(w, num, replacement=bool(count[i] < num), generator=generator)
+        idx = torch.multinomial(w, num, replacement=count < num, generator=generator)
         out.append(pts[i, idx.to(pts.device)])
     return torch.stack(out)
 

@@ -26,7 +26,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from .._checks import check_shape
-from ..camera import backproject_pixels
+from ..camera import backproject_pixels, project_points
 from ..csd import ControlSideScoreDistillation
 from ..dct import DeformableCorrespondenceTuning
 from ..losses import coarse_circle_loss, fine_circle_loss, offset_loss
@@ -696,19 +696,21 @@ class ReferenceModel(nn.Module):
                     x.detach(), lifted, *pose_init, cfg.fine_verify, valid=z > 0
                 )
                 pose_init = (R0, t0)
-                if cfg.verified_pose == "rigid":
-                    return Registration(
-                        R0,
-                        t0,
-                        x,
-                        corr.pixels,
-                        corr.weight,
-                        mask,
-                        torch.ones(b, dtype=torch.bool, device=x.device),
-                        patch_idx,
-                        node_idx,
-                        e.groups,
-                    )
+            if cfg.verified_pose == "rigid":  # the verified (and refit) motion is the pose
+                if mask is None:  # its inliers: the matches it reprojects within the threshold
+                    uv, zc = project_points(x, K, *pose_init)
+                    mask = ((uv - pixels).norm(dim=-1) < cfg.verify_threshold) & (zc > 0)
+                return Registration(
+                    *pose_init,
+                    x,
+                    corr.pixels,
+                    corr.weight,
+                    mask,
+                    torch.ones(b, dtype=torch.bool, device=x.device),
+                    patch_idx,
+                    node_idx,
+                    e.groups,
+                )
         sol = pnp_ransac(
             x,
             pixels,
