@@ -88,13 +88,16 @@ def _check_training_step(
         assert float((gw - gg).norm() / gw.norm()) < rtol
 
 
-def _check_register(backend: str, dtype: torch.dtype, rtol: float) -> None:
+def _check_register(
+    backend: str, dtype: torch.dtype, rtol: float, verify: bool | None = None
+) -> None:
     model, args = _model(dtype)
     model.eval()
     gen = lambda: torch.Generator().manual_seed(0)
-    want = model.register(*args[:4], generator=gen())
+    want = model.register(*args[:4], verify=verify, generator=gen())
     torch._dynamo.reset()
-    got = torch.compile(model.register, backend=backend)(*args[:4], generator=gen())
+    compiled = torch.compile(model.register, backend=backend)
+    got = compiled(*args[:4], verify=verify, generator=gen())
     assert torch.equal(want.pixels, got.pixels)
     torch.testing.assert_close(got.R, want.R, rtol=rtol, atol=rtol)
     torch.testing.assert_close(got.t, want.t, rtol=rtol, atol=rtol)
@@ -139,8 +142,9 @@ def test_training_step_compiled_aot_eager() -> None:
     _check_training_step("aot_eager", torch.float32, 1e-4)
 
 
-def test_register_compiled_aot_eager() -> None:
-    _check_register("aot_eager", torch.float32, 1e-4)
+@pytest.mark.parametrize("verify", [None, False], ids=["verified", "learnt path"])
+def test_register_compiled_aot_eager(verify: bool | None) -> None:
+    _check_register("aot_eager", torch.float32, 1e-4, verify)
 
 
 # Inductor in float64. In float32 its kernels round differently from eager's, and the
@@ -157,5 +161,6 @@ def test_training_step_compiled_inductor_losses() -> None:
 
 
 @heavy_compile
-def test_register_compiled_inductor() -> None:
-    _check_register("inductor", torch.float64, 1e-6)
+@pytest.mark.parametrize("verify", [None, False], ids=["verified", "learnt path"])
+def test_register_compiled_inductor(verify: bool | None) -> None:
+    _check_register("inductor", torch.float64, 1e-6, verify)

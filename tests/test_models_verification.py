@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+from typing import Any
 
 import pytest
 import torch
@@ -204,6 +205,18 @@ def test_refit_rigid_tightens_onto_the_pairs_that_agree(device: torch.device) ->
         refit_rigid(src, dst, R0[:1], t0, (0.1,))
 
 
+def _record(monkeypatch: pytest.MonkeyPatch, module: object, fn: Any) -> list[Any]:
+    """Patch ``module``'s ``fn`` with a wrapper that appends each result to the returned list."""
+    results: list[Any] = []
+
+    def wrapped(*args: Any, **kwargs: Any) -> Any:
+        results.append(fn(*args, **kwargs))
+        return results[-1]
+
+    monkeypatch.setattr(module, fn.__name__, wrapped)
+    return results
+
+
 def test_model_fine_verification_keeps_the_matches_that_agree_in_3d(
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
@@ -222,13 +235,8 @@ def test_model_fine_verification_keeps_the_matches_that_agree_in_3d(
         calls.append((args, kwargs, refit_rigid(*args, **kwargs)))
         return calls[-1][2]
 
-    verified = []
     monkeypatch.setattr(model_module, "refit_rigid", spy)
-    monkeypatch.setattr(
-        model_module,
-        "verify_patch_pairs",
-        lambda *a, **k: verified.append(verify_patch_pairs(*a, **k)) or verified[-1],
-    )
+    verified = _record(monkeypatch, model_module, verify_patch_pairs)
     reg = model.register(
         b.image, b.points, b.K, b.depth, generator=torch.Generator().manual_seed(0)
     )
@@ -274,11 +282,8 @@ def test_model_verified_pose_rigid_is_the_refit_motion(monkeypatch: pytest.Monke
         )
     ).eval()
     b = _batch()
-    fits = []
-    monkeypatch.setattr(
-        model_module, "refit_rigid", lambda *a, **k: fits.append(refit_rigid(*a, **k)) or fits[-1]
-    )
-    solved = []
+    fits = _record(monkeypatch, model_module, refit_rigid)
+    solved: list[int] = []
     monkeypatch.setattr(model_module, "pnp_ransac", lambda *a, **k: solved.append(1))
     reg = model.register(
         b.image, b.points, b.K, b.depth, generator=torch.Generator().manual_seed(0)
@@ -296,12 +301,7 @@ def test_model_verified_pose_rigid_is_the_refit_motion(monkeypatch: pytest.Monke
     # with the coarse verification alone, the verified motion is the pose
     coarse_only = ReferenceModel(dataclasses.replace(model.config, fine_verify=())).eval()
     coarse_only.load_state_dict(model.state_dict())
-    verified = []
-    monkeypatch.setattr(
-        model_module,
-        "verify_patch_pairs",
-        lambda *a, **k: verified.append(verify_patch_pairs(*a, **k)) or verified[-1],
-    )
+    verified = _record(monkeypatch, model_module, verify_patch_pairs)
     reg = coarse_only.register(
         b.image, b.points, b.K, b.depth, generator=torch.Generator().manual_seed(0)
     )
