@@ -71,21 +71,17 @@ def _step(model: ReferenceModel, fn: Any, args: list[torch.Tensor]) -> tuple[Any
     return out, torch.cat(grads)
 
 
-def _check_training_step(
-    backend: str, dtype: torch.dtype, rtol: float, gradient: bool = True
-) -> None:
+def _check_training_step(backend: str, dtype: torch.dtype, rtol: float) -> None:
     model, args = _model(dtype)
     model.train()
     want, gw = _step(model, model, args)
     assert float(want.pose_converged) > 0 and float(want.csd) > 0  # every term is live
     torch._dynamo.reset()
-    with pytest.warns(UserWarning, match="aot_eager"):  # the inductor gradient's limitation
-        got, gg = _step(model, torch.compile(model, backend=backend), args)
+    got, gg = _step(model, torch.compile(model, backend=backend), args)
     for name in ("loss", "coarse", "fine", "offset", "csd"):
         a, c = getattr(want, name), getattr(got, name)
         assert abs(float(a) - float(c)) <= rtol * abs(float(a)), (name, float(a), float(c))
-    if gradient:
-        assert float((gw - gg).norm() / gw.norm()) < rtol
+    assert float((gw - gg).norm() / gw.norm()) < rtol
 
 
 def _check_register(
@@ -153,11 +149,27 @@ def test_register_compiled_aot_eager(verify: bool | None) -> None:
 # pairs and the pose. Such a flip is a different valid choice, not an error; in float64
 # none happens on these pairs.
 @heavy_compile
-def test_training_step_compiled_inductor_losses() -> None:
-    """The losses only: the parameter gradient of the inductor-compiled step differs from
-    eager's by 10-17 % of its norm (docs/compile.rst, "The reference model": a documented
-    limitation; aot_eager's gradient is exact, tested above)."""
-    _check_training_step("inductor", torch.float64, 1e-6, gradient=False)
+def test_training_step_compiled_inductor() -> None:
+    """Losses and parameter gradient. With the image encoder inside the step's graph,
+    inductor's gradient was 10-17 % off eager's; the encoder now runs eagerly in a compiled
+    caller (``models.model._image_features``; docs/compile.rst, "The reference model")."""
+    _check_training_step("inductor", torch.float64, 1e-6)
+
+
+def test_the_image_encoder_stays_out_of_a_compiled_graph() -> None:
+    """The work-around itself, checked in CI: the encoder is reached through
+    ``torch.compiler.disable``, so dynamo never traces it into the step's graph."""
+    from diffreg_ops.models import model as model_module
+
+    assert getattr(model_module._image_features, "_torchdynamo_disable", False)
+    model, args = _model()
+    seen: list[bool] = []
+    model.image_encoder.register_forward_pre_hook(
+        lambda *_: seen.append(torch.compiler.is_compiling())
+    )
+    torch._dynamo.reset()
+    torch.compile(model.encode, backend="eager")(*args[:4])
+    assert seen == [False]
 
 
 @heavy_compile

@@ -144,6 +144,20 @@ class Encoding(NamedTuple):
     grid: torch.Tensor
 
 
+@torch.compiler.disable
+def _image_features(
+    encoder: ImageEncoder, image: torch.Tensor, K: torch.Tensor, depth: torch.Tensor | None
+) -> Any:
+    """The image encoder, kept out of a compiled caller's graph (one graph break).
+
+    Compiled by inductor in one graph with the rest of the training step, the encoder's
+    parameter gradient came out wrong (48 % of its norm, torch 2.13, CPU, float64), while the
+    encoder compiled alone, fed the step's own incoming gradients, is exact, and so is the
+    step compiled with the encoder left eager (docs/compile.rst, "The reference model").
+    """
+    return encoder(image, K, depth)
+
+
 def _per_sample_mean(values: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
     """Mean over the valid entries of each sample (0 without any), then over samples."""
     v = valid.to(values.dtype)
@@ -267,7 +281,7 @@ class ReferenceModel(nn.Module):
         rgbd = self.config.image_input == "rgbd"
         if rgbd and depth is None:
             raise ValueError("depth: required by a model with image_input = 'rgbd'")
-        img = self.image_encoder(image, K, depth)
+        img = _image_features(self.image_encoder, image, K, depth)
         pts = self.point_encoder(points)
         hf, wf = img.fine.shape[-2:]
         c2, c3 = img.coarse.flatten(2).transpose(1, 2), pts.coarse
@@ -375,15 +389,6 @@ class ReferenceModel(nn.Module):
         Raises:
             ShapeError: bad shapes.
         """
-        if torch.compiler.is_compiling():  # one graph break, before the work starts
-            warnings.warn(
-                "ReferenceModel.forward under torch.compile: with the inductor backend the "
-                "training step's losses equal eager's but its gradient does not (10-17 % of "
-                "its norm, measured in float64; docs/compile.rst, 'The reference model'); "
-                "compile it with backend='aot_eager', which is exact",
-                UserWarning,
-                stacklevel=2,
-            )
         cfg = self.config
         b = image.shape[0]
         if depth_gt is not None:
