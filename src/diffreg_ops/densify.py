@@ -195,10 +195,14 @@ def _check_kernel(kernel: object) -> tuple[str, int] | tuple[tuple[int, ...], ..
     return tuple(tuple(int(v) for v in row) for row in k.tolist())
 
 
+@torch.compiler.disable
 def _kernel_rows(
     kernel: tuple[str, int] | tuple[tuple[int, ...], ...],
 ) -> tuple[tuple[bool, ...], ...]:
-    """The checked kernel as nested host booleans (what the morphology plans with)."""
+    """The checked kernel as nested host booleans (what the morphology plans with).
+
+    Left out of a compiled graph: dynamo may treat the kernel's size as a symbolic integer
+    (it varies between calls), and the plan must be built from concrete booleans."""
     if not isinstance(kernel[0], str):
         return tuple(tuple(bool(v) for v in row) for row in kernel)
     shape, r = kernel[0], int(kernel[1]) // 2
