@@ -124,8 +124,9 @@ class ModelConfig:
             ``"bpnp"``: BPnP's refinement from the verified motion (refit by
             ``fine_verify`` if given) on the fine matches it reprojects within
             ``verify_threshold`` pixels (and, with ``fine_verify``, that lie within its
-            last radius); ``"rigid"``: that motion itself, whose inliers are the same
-            matches. BPnP on those pixels, a few pixels off, was measured to move the
+            last radius); ``"rigid"``: that motion itself, whose inliers are the matches
+            within the last radius with ``fine_verify``, else those it reprojects within
+            ``verify_threshold``. BPnP on those pixels, a few pixels off, was measured to move the
             refit motion away from the truth (docs/models.rst). Without the verification
             (``coarse_verify = 0`` or ``verify=False``) the key does nothing.
         coarse_pnp: inference: pixels, the inlier threshold of PnP-RANSAC on the coarse

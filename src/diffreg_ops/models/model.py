@@ -701,40 +701,36 @@ class ReferenceModel(nn.Module):
                     x.detach(), lifted, *pose_init, cfg.fine_verify, valid=z > 0
                 )
                 pose_init = (R0, t0)
-            if cfg.verified_pose == "rigid":  # the verified (and refit) motion is the pose
-                if mask is None:  # its inliers: the matches it reprojects within the threshold
-                    uv, zc = project_points(x, K, *pose_init)
-                    mask = ((uv - pixels).norm(dim=-1) < cfg.verify_threshold) & (zc > 0)
-                return Registration(
-                    *pose_init,
-                    x,
-                    corr.pixels,
-                    corr.weight,
-                    mask,
-                    torch.ones(b, dtype=torch.bool, device=x.device),
-                    patch_idx,
-                    node_idx,
-                    e.groups,
-                )
-        sol = pnp_ransac(
-            x,
-            pixels,
-            K,
-            threshold=cfg.verify_threshold if seeded else cfg.ransac_threshold,
-            num_hypotheses=cfg.ransac_hypotheses,
-            hessian=cfg.hessian,
-            generator=generator,
-            pose_init=pose_init,
-            mask=mask,
-        )
+        if verified is not None and cfg.verified_pose == "rigid":
+            # the verified (and refit) motion is the pose; without the fine verification its
+            # inliers are the matches it reprojects within the threshold
+            assert pose_init is not None  # set from the verified motion above
+            R, t = pose_init
+            if mask is None:
+                uv, zc = project_points(x, K, R, t)
+                mask = ((uv - pixels).norm(dim=-1) < cfg.verify_threshold) & (zc > 0)
+            inliers, converged = mask, torch.ones(b, dtype=torch.bool, device=x.device)
+        else:
+            sol = pnp_ransac(
+                x,
+                pixels,
+                K,
+                threshold=cfg.verify_threshold if seeded else cfg.ransac_threshold,
+                num_hypotheses=cfg.ransac_hypotheses,
+                hessian=cfg.hessian,
+                generator=generator,
+                pose_init=pose_init,
+                mask=mask,
+            )
+            R, t, inliers, converged = sol.R, sol.t, sol.inliers, sol.converged
         return Registration(
-            sol.R,
-            sol.t,
+            R,
+            t,
             x,
             corr.pixels,
             corr.weight,
-            sol.inliers,
-            sol.converged,
+            inliers,
+            converged,
             patch_idx,
             node_idx,
             e.groups,
