@@ -114,10 +114,8 @@ def main() -> None:
             corr = _matches(model, e, pi, ni, torch.gather(flat, 1, top), args.subpixel)
             x, off = model._offsets(e, corr, b.points, b.K)
             pix = corr.pixels.expand(n, -1, -1)
-            fine_depth = b.depth_gt[:, 0, ::stride, ::stride]
-            u = (pix[..., 0] / stride).round().long()
-            v = (pix[..., 1] / stride).round().long()
-            z = fine_depth[torch.arange(n)[:, None], v, u]
+            fine_depth = b.depth_gt[:, 0, ::stride, ::stride].flatten(1)
+            z = torch.gather(fine_depth, 1, corr.pixel_idx.expand(n, -1))
             lifted = backproject_pixels(pix, z, b.K, b.R, b.t)
             has = z > 0
             errors["offset"].append(off.norm(dim=-1)[has])

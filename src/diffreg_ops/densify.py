@@ -137,13 +137,18 @@ def structuring_element(shape: str, size: int) -> torch.Tensor:
     check_choice(shape, "shape", Shape)
     if isinstance(size, bool) or not isinstance(size, int) or size < 1 or size % 2 == 0:
         raise ValueError(f"size: expected an odd integer >= 1, got {size!r}")
+    return torch.tensor(_element_rows(shape, size), dtype=torch.bool)
+
+
+def _element_rows(shape: str, size: int) -> tuple[tuple[bool, ...], ...]:
+    """The named element as nested host booleans (:func:`structuring_element`'s values)."""
     r = size // 2
-    i = torch.arange(-r, r + 1).abs()
+    span = range(-r, r + 1)
     if shape == "diamond":
-        return i[:, None] + i[None, :] <= r
+        return tuple(tuple(abs(i) + abs(j) <= r for j in span) for i in span)
     if shape == "cross":
-        return (i[:, None] == 0) | (i[None, :] == 0)
-    return torch.ones(size, size, dtype=torch.bool)
+        return tuple(tuple(i == 0 or j == 0 for j in span) for i in span)
+    return tuple(tuple(True for _ in span) for _ in span)
 
 
 class _Options(NamedTuple):
@@ -203,15 +208,9 @@ def _kernel_rows(
 
     Left out of a compiled graph: dynamo may treat the kernel's size as a symbolic integer
     (it varies between calls), and the plan must be built from concrete booleans."""
-    if not isinstance(kernel[0], str):
-        return tuple(tuple(bool(v) for v in row) for row in kernel)
-    shape, r = kernel[0], int(kernel[1]) // 2
-    span = range(-r, r + 1)
-    if shape == "diamond":
-        return tuple(tuple(abs(i) + abs(j) <= r for j in span) for i in span)
-    if shape == "cross":
-        return tuple(tuple(i == 0 or j == 0 for j in span) for i in span)
-    return tuple(tuple(True for _ in span) for _ in span)
+    if isinstance(kernel[0], str):
+        return _element_rows(kernel[0], int(kernel[1]))
+    return tuple(tuple(bool(v) for v in row) for row in kernel)
 
 
 def _check_options(
