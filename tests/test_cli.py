@@ -29,14 +29,19 @@ def test_demo_runs_and_reports(
     assert main(["demo", "--batch", "1", "--out", str(png)]) == 0
     out = capsys.readouterr().out
     assert "diffreg_ops demo" in out and "time:" in out
+    # the defaults are the shipped config's: the size and density its checkpoint runs at
+    shipped = demo.shipped_data_config()
+    size, points = f"{shipped.height}x{shipped.width}", f"{shipped.num_points} points per cloud"
+    assert size in out.splitlines()[0] and points in out.splitlines()[0]
     assert "model input: RGB" in out.splitlines()[1]  # the first lines say what it sees
     for name in ("IR ", "FMR ", "RR ", "RRE ", "RTE "):
         assert name in out
     from PIL import Image
 
     (figure,) = drawn
+    panel = shipped.width * demo.figure_scale(shipped.width)
     with Image.open(png) as im:  # image | cloud | cloud under the predicted pose, labelled
-        assert im.size[::-1] == figure.image.shape[:2] and im.size[0] == 3 * 160 * 3
+        assert im.size[::-1] == figure.image.shape[:2] and im.size[0] == 3 * panel
     texts = [t.text for t in figure.texts]
     # the figure says what the model saw and the pair's RMSE, as the report prints them
     assert "The model saw RGB-D" in texts[0]

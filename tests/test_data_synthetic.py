@@ -45,6 +45,25 @@ def test_same_seed_gives_the_same_pairs_bit_for_bit() -> None:
     assert not np.array_equal(make_scene(12).room_size, make_scene(11).room_size)
 
 
+def test_the_sensor_model_never_changes_which_pairs_are_drawn() -> None:
+    # the overlap that selects the pairs is the clean geometry's, so a noisy set holds the
+    # clean set's pairs (a noisy cloud's own overlap is lower, and this scene's too low)
+    kw = {"height": 60, "width": 80, "seed": 3}
+    noise = SensorNoise(depth_std=0.01, drop_rate=0.1)
+    clean = make_pairs(make_scene(11), 3, **kw)
+    noisy = make_pairs(make_scene(11), 3, noise=noise, **kw)
+    for a, b in zip(clean, noisy, strict=True):
+        assert a.name == b.name and a.overlap == b.overlap
+        assert torch.equal(a.depth_gt, b.depth_gt) and torch.equal(a.R, b.R)
+        assert not torch.equal(a.depth, b.depth) and a.points.shape != b.points.shape
+        # the noisy cloud: same surface, its own overlap lower
+        own = image_cloud_overlap(
+            b.points[None].double(), b.depth_gt[None].double(), b.K[None].double(),
+            b.R[None].double(), b.t[None].double(), VOXEL,
+        )  # fmt: skip
+        assert float(own[0]) < b.overlap
+
+
 def test_dataset_items_are_the_scene_pairs_and_deterministic() -> None:
     ds = SyntheticPairs(2, 2, seed=5, height=30, width=40)
     assert len(ds) == 4

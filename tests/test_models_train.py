@@ -190,6 +190,22 @@ def test_eval_runs_the_checkpoint_with_the_configs_inference_settings(
     assert used.coarse_dim == trained.coarse_dim  # the architecture stays the checkpoint's
 
 
+def test_eval_refuses_held_out_images_of_another_size(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from diffreg_ops.models import ModelConfig, ReferenceModel, save_checkpoint
+
+    cfg = _config(tmp_path, "size")  # [data] 48x64
+    folder = tmp_path / "pairs"
+    argv = ["make-data", "--out", str(folder), "--scenes", "1", "--pairs-per-scene", "1"]
+    assert main([*argv, "--size", "24x32", "--split", "test", "--no-progress"]) == 0
+    ckpt = save_checkpoint(tmp_path / "m.pt", ReferenceModel(load_config(cfg)[0]), step=1)
+    args = ["eval", str(cfg), str(ckpt), "--test-root", str(folder), "--no-progress"]
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    assert "the held-out images are 24x32" in err and "make-data --size 48x64" in err
+
+
 def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))

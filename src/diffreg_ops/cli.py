@@ -213,7 +213,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     demo = sub.add_parser("demo", help="run a synthetic registration end to end")
     demo.add_argument("--batch", type=int, default=2, help="synthetic pairs (default 2)")
-    demo.add_argument("--points", type=int, default=2048, help="points per cloud (default 2048)")
+    demo.add_argument(
+        "--points", type=int, default=None, help="points per cloud (default: the shipped config's)"
+    )
     demo.add_argument("--seed", type=int, default=0, help="scene seed (held out from training)")
     demo.add_argument("--out", default="diffreg-demo.png", help="PNG figure to write ('' for none)")
     demo.set_defaults(func=_demo)

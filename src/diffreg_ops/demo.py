@@ -27,7 +27,15 @@ import torch
 
 from .camera import project_points, transform_points
 
-__all__ = ["DemoFigure", "FigureText", "demo_figure", "qualitative_figure", "run_demo"]
+__all__ = [
+    "DemoFigure",
+    "FigureText",
+    "demo_figure",
+    "figure_scale",
+    "qualitative_figure",
+    "run_demo",
+    "shipped_data_config",
+]
 
 GREEN = (40, 220, 60)
 RED = (230, 40, 40)
@@ -254,24 +262,43 @@ def demo_figure(
     return DemoFigure(np.asarray(fig), tuple(texts))
 
 
+def shipped_data_config() -> Any:
+    """The ``[data]`` table (:class:`~diffreg_ops.models.train.DataConfig`) of the shipped
+    ``reference.toml``: the image size and cloud density the shipped checkpoint runs at."""
+    from importlib import resources
+
+    from .models.train import load_config
+
+    ref = resources.files("diffreg_ops.models").joinpath("configs/reference.toml")
+    with resources.as_file(ref) as path:
+        return load_config(path)[1]
+
+
+def figure_scale(width: int) -> int:
+    """The demo figure's upscaling of an image ``width`` pixels wide: panels at least 480
+    pixels wide (3 at 160, 2 at 320)."""
+    return max(1, -(-480 // width))
+
+
 def run_demo(
     batch: int = 2,
-    num_points: int = 2048,
+    num_points: int | None = None,
     seed: int = 0,
     out: str | Path | None = "diffreg-demo.png",
-    height: int = 120,
-    width: int = 160,
+    height: int | None = None,
+    width: int | None = None,
 ) -> dict[str, float]:
     """Run the demo and print a short report; returns the figures it printed.
 
     Args:
         batch: synthetic pairs to register (one scene).
-        num_points: points each cloud is subsampled to.
+        num_points: points each cloud is subsampled to (``None``: the shipped config's,
+            :func:`shipped_data_config`).
         seed: the scene's seed (the training scenes used seed 0 and the held-out ones
             1000; the demo uses ``5000 + seed``, never seen in training).
         out: PNG of the first pair (``None``: none).
-        height: image rows (multiple of 8).
-        width: image columns (multiple of 8).
+        height: image rows (multiple of 8; ``None``: the shipped config's).
+        width: image columns (multiple of 8; ``None``: the shipped config's).
 
     Returns:
         ``ir``, ``fmr``, ``rr``, ``rre_deg``, ``rte_m`` (means over the pairs; RRE / RTE over
@@ -290,6 +317,11 @@ def run_demo(
 
     if batch < 1:
         raise ValueError(f"batch: expected >= 1, got {batch}")
+    if num_points is None or height is None or width is None:
+        shipped = shipped_data_config()
+        num_points = shipped.num_points if num_points is None else num_points
+        height = shipped.height if height is None else height
+        width = shipped.width if width is None else width
     t0 = time.perf_counter()
     data = PreparedPairs(
         SyntheticPairs(1, batch, 5000 + seed, height=height, width=width), num_points, seed=2
@@ -348,6 +380,7 @@ def run_demo(
                     reg.points_3d[i][used],
                     reg.pixels[i][used],
                     correct[i][used],
+                    scale=figure_scale(width),
                 )
             )
             verdict = "registered" if ok[i] else "not registered"

@@ -90,11 +90,16 @@ def iter_pairs(
     consecutive frames is fused into a cloud (:func:`fuse_depth_frames`, voxel
     ``voxel_size``) and a query frame at most ``max_gap`` frames before or after the
     window (never one of its frames) gives the image and its depth map; the pair is kept if
-    its overlap (:func:`image_cloud_overlap` with tolerance ``voxel_size``, computed on the
-    returned float values of the clean depth) is at least ``min_overlap``. Frames are
-    rendered once and shared between pairs. The sensor's errors (``noise``: depth noise,
-    dropped pixels, holes) affect the fused clouds as well as the query depth ``depth``, the
-    model's input; ``depth_gt`` is the query frame's clean depth, the ground truth.
+    its overlap (:func:`image_cloud_overlap` with tolerance ``voxel_size``) is at least
+    ``min_overlap``. The overlap is the clean geometry's: that of the cloud fused from the
+    clean depth frames against the query's clean depth (without ``noise``, exactly the
+    returned values), so the sensor model never changes which pairs are drawn: a noisy set
+    holds the pairs of the clean set of the same seed and size. (The noisy cloud's own overlap
+    falls with the noise, and more at higher resolution: its points spread into more voxels
+    around the surface.) Frames are rendered once and shared between pairs. The sensor's
+    errors (``noise``: depth noise, dropped pixels, holes) affect the fused clouds as well as
+    the query depth ``depth``, the model's input; ``depth_gt`` is the query frame's clean
+    depth, the ground truth.
 
     Args:
         scene: the scene.
@@ -144,7 +149,7 @@ def iter_pairs(
     rng = seed_rng(scene.seed, seed, 0xA1)
     depths: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # (sensor, clean) millimetres
     images: dict[int, np.ndarray] = {}
-    clouds: dict[int, torch.Tensor] = {}
+    clouds: dict[tuple[int, bool], torch.Tensor] = {}
 
     def depths_of(i: int) -> tuple[np.ndarray, np.ndarray]:
         if i not in depths:
@@ -167,15 +172,20 @@ def iter_pairs(
             images[i] = image
         return images[i]
 
-    def cloud(j: int) -> torch.Tensor:
-        """The cloud fused from frames j .. j + cloud_frames - 1, in the world frame."""
-        if j not in clouds:
-            idx = range(j, j + cloud_frames)
-            depth = torch.stack([depth_to_tensor(depths_of(i)[0], dtype=f64) for i in idx])
-            clouds[j] = fuse_depth_frames(
+    def cloud(j: int, clean: bool = False) -> torch.Tensor:
+        """The cloud fused from frames j .. j + cloud_frames - 1 (their sensor depth, or
+        their clean depth), in the world frame."""
+        idx = range(j, j + cloud_frames)
+        if clean and all(depths_of(i)[0] is depths_of(i)[1] for i in idx):
+            clean = False  # no sensor errors: the same cloud
+        if (j, clean) not in clouds:
+            depth = torch.stack(
+                [depth_to_tensor(depths_of(i)[1 if clean else 0], dtype=f64) for i in idx]
+            )
+            clouds[j, clean] = fuse_depth_frames(
                 depth, K64, R_all[j : j + cloud_frames], t_all[j : j + cloud_frames], voxel_size
             )
-        return clouds[j]
+        return clouds[j, clean]
 
     used: set[tuple[int, int]] = set()
     for p in range(num_pairs):
@@ -188,21 +198,23 @@ def iter_pairs(
             if (j, q) in used:
                 continue
             used.add((j, q))
-            world = cloud(j)
+            world, world_clean = cloud(j), cloud(j, clean=True)
             if cloud_frame == "camera":  # the cloud in the frame of its first camera
                 pts = transform_points(world[None], R_all[j][None], t_all[j][None])[0]
+                pts_clean = transform_points(world_clean[None], R_all[j][None], t_all[j][None])[0]
                 R_gt = R_all[q] @ R_all[j].T
                 t_gt = t_all[q] - R_gt @ t_all[j]
             else:
-                pts, R_gt, t_gt = world, R_all[q], t_all[q]
+                pts, pts_clean, R_gt, t_gt = world, world_clean, R_all[q], t_all[q]
             image = image_of(q)
             depth_mm, clean_mm = depths_of(q)
             out = [
                 x.to(dtype) for x in (depth_to_tensor(clean_mm, dtype=f64), pts, K64, R_gt, t_gt)
             ]
-            # the overlap of exactly the values returned (the clean depth: the ground truth),
-            # so that it can be recomputed
-            depth_o, pts_o, K_o, R_o, t_o = (x.to(f64)[None] for x in out)
+            # the overlap of exactly the values returned (the clean depth: the ground truth,
+            # and without noise the cloud), so that it can be recomputed
+            depth_o, _, K_o, R_o, t_o = (x.to(f64)[None] for x in out)
+            pts_o = pts_clean.to(dtype).to(f64)[None]
             overlap = float(image_cloud_overlap(pts_o, depth_o, K_o, R_o, t_o, voxel_size)[0])
             if overlap >= min_overlap and len(pts) > 0:
                 depth_gt = out[0]

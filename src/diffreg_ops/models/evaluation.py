@@ -24,7 +24,14 @@ from ..metrics import (
 )
 from .matching import patch_overlaps
 from .model import ReferenceModel
-from .train import PreparedPairs, load_checkpoint, load_config, make_dataset, resolve_device
+from .train import (
+    DataConfig,
+    PreparedPairs,
+    load_checkpoint,
+    load_config,
+    make_dataset,
+    resolve_device,
+)
 
 __all__ = ["evaluate", "evaluate_command", "evaluate_config"]
 
@@ -178,6 +185,7 @@ def evaluate_config(
     if test_root is not None:
         data_cfg.test_root = test_root
     data = make_dataset(data_cfg, "test")
+    _check_image_size(data, data_cfg, config)
     if train_cfg.threads > 0:
         torch.set_num_threads(train_cfg.threads)
     return evaluate(
@@ -192,6 +200,21 @@ def evaluate_config(
         prior_sigma=prior_sigma,
         protocol=protocol,
     )
+
+
+def _check_image_size(data: Any, data_cfg: DataConfig, config: str | Path) -> None:
+    """Synthetic configs: the held-out images have the config's ``[data]`` size, the size
+    its model was trained at (a model evaluated at another resolution is silently worse)."""
+    if data_cfg.kind == "matr" or len(data) == 0:
+        return  # (real data: the folder's own size, scaled by image_scale)
+    h, w = data[0].image.shape[-2:]
+    if (h, w) != (data_cfg.height, data_cfg.width):
+        raise ValueError(
+            f"{config}: the held-out images are {h}x{w}, but its [data] height and width "
+            f"(the size the model trains at) are {data_cfg.height}x{data_cfg.width}; make the "
+            f"pairs with `diffreg-ops make-data --size {data_cfg.height}x{data_cfg.width}` or "
+            "set [data] height and width to their size"
+        )
 
 
 def evaluate_command(
