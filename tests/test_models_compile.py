@@ -49,6 +49,8 @@ def test_farthest_point_sampling_compiled_with_its_gather() -> None:
 
 @lru_cache(maxsize=1)
 def _pairs() -> PreparedPairs:
+    """Two pairs, at a quarter of the shipped model's image size and half its cloud density
+    (for speed: the same code paths; its pose still converges on them)."""
     return PreparedPairs(SyntheticPairs(1, 2, seed=7), 2048)
 
 
@@ -128,7 +130,8 @@ def test_host_synchronisations_of_the_model() -> None:
     for counts in (one, two):
         assert counts["register"] == {"Tensor.tolist": 1}
         assert sum(counts["training backward"].values()) == 0
-    for name, fixed in (("register, verify=False", 9), ("training forward", 12)):
+    # (the learnt path: the coarse PnP's RANSAC, then the fine level's seeded refinement)
+    for name, fixed in (("register, verify=False", 15), ("training forward", 12)):
         for counts in (one, two):
             c = counts[name]
             assert sum(c.values()) - c["aten.is_nonzero"] == fixed, (name, c)
