@@ -193,7 +193,7 @@ def test_eval_runs_the_checkpoint_with_the_configs_inference_settings(
 def test_eval_refuses_held_out_images_of_another_size(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    from diffreg_ops.models import ModelConfig, ReferenceModel, save_checkpoint
+    from diffreg_ops.models import ReferenceModel, save_checkpoint
 
     cfg = _config(tmp_path, "size")  # [data] 48x64
     folder = tmp_path / "pairs"
