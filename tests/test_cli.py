@@ -8,6 +8,7 @@ from pathlib import Path
 import pytest
 
 from diffreg_ops.cli import main
+from diffreg_ops.models.train import shipped_data_config
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -30,7 +31,7 @@ def test_demo_runs_and_reports(
     out = capsys.readouterr().out
     assert "diffreg_ops demo" in out and "time:" in out
     # the defaults are the shipped config's: the size and density its checkpoint runs at
-    shipped = demo.shipped_data_config()
+    shipped = shipped_data_config()
     size, points = f"{shipped.height}x{shipped.width}", f"{shipped.num_points} points per cloud"
     assert size in out.splitlines()[0] and points in out.splitlines()[0]
     assert "model input: RGB" in out.splitlines()[1]  # the first lines say what it sees

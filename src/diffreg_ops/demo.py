@@ -34,7 +34,6 @@ __all__ = [
     "figure_scale",
     "qualitative_figure",
     "run_demo",
-    "shipped_data_config",
 ]
 
 GREEN = (40, 220, 60)
@@ -262,18 +261,6 @@ def demo_figure(
     return DemoFigure(np.asarray(fig), tuple(texts))
 
 
-def shipped_data_config() -> Any:
-    """The ``[data]`` table (:class:`~diffreg_ops.models.train.DataConfig`) of the shipped
-    ``reference.toml``: the image size and cloud density the shipped checkpoint runs at."""
-    from importlib import resources
-
-    from .models.train import load_config
-
-    ref = resources.files("diffreg_ops.models").joinpath("configs/reference.toml")
-    with resources.as_file(ref) as path:
-        return load_config(path)[1]
-
-
 def figure_scale(width: int) -> int:
     """The demo figure's upscaling of an image ``width`` pixels wide: panels at least 480
     pixels wide (3 at 160, 2 at 320)."""
@@ -293,7 +280,7 @@ def run_demo(
     Args:
         batch: synthetic pairs to register (one scene).
         num_points: points each cloud is subsampled to (``None``: the shipped config's,
-            :func:`shipped_data_config`).
+            :func:`~diffreg_ops.models.train.shipped_data_config`).
         seed: the scene's seed (the training scenes used seed 0 and the held-out ones
             1000; the demo uses ``5000 + seed``, never seen in training).
         out: PNG of the first pair (``None``: none).
@@ -313,7 +300,7 @@ def run_demo(
     from .metrics import inlier_ratio, registration_rmse
     from .metrics import relative_rotation_error as rre_fn
     from .metrics import relative_translation_error as rte_fn
-    from .models.train import PreparedPairs, load_pretrained
+    from .models.train import PreparedPairs, load_pretrained, shipped_data_config
 
     if batch < 1:
         raise ValueError(f"batch: expected >= 1, got {batch}")

@@ -201,7 +201,11 @@ def iter_pairs(
             world, world_clean = cloud(j), cloud(j, clean=True)
             if cloud_frame == "camera":  # the cloud in the frame of its first camera
                 pts = transform_points(world[None], R_all[j][None], t_all[j][None])[0]
-                pts_clean = transform_points(world_clean[None], R_all[j][None], t_all[j][None])[0]
+                pts_clean = (
+                    pts
+                    if world_clean is world
+                    else transform_points(world_clean[None], R_all[j][None], t_all[j][None])[0]
+                )
                 R_gt = R_all[q] @ R_all[j].T
                 t_gt = t_all[q] - R_gt @ t_all[j]
             else:

@@ -55,6 +55,7 @@ __all__ = [
     "load_pretrained",
     "make_dataset",
     "save_checkpoint",
+    "shipped_data_config",
     "train",
 ]
 
@@ -423,6 +424,14 @@ def load_checkpoint(
     model = ReferenceModel(config)
     load_weights(model, state["model"], path, "its model_config")
     return model.eval(), state
+
+
+def shipped_data_config() -> DataConfig:
+    """The ``[data]`` table of the shipped ``reference.toml``: the image size and cloud
+    density the shipped checkpoint (:func:`load_pretrained`) runs at."""
+    ref = resources.files("diffreg_ops.models").joinpath("configs/reference.toml")
+    with resources.as_file(ref) as p:
+        return load_config(p)[1]
 
 
 def load_pretrained() -> ReferenceModel:
