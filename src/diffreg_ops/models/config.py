@@ -59,6 +59,7 @@ INFERENCE_KEYS = (
     "coarse_pnp",
     "coarse_rank",
     "subpixel",
+    "fine_window",
     "ransac_threshold",
     "ransac_hypotheses",
     "test_patches",
@@ -98,6 +99,10 @@ class ModelConfig:
         train_patches: ground-truth patch pairs per sample during training.
         test_patches: predicted patch pairs per sample at inference.
         per_patch: correspondences per patch pair.
+        fine_window: the fine level matches a patch pair's points against the fine pixels
+            of the ``fine_window x fine_window`` image patches centred on its patch (odd;
+            1: the patch alone; :func:`~diffreg_ops.models.patch_pixels`). Training and
+            inference.
         dct_hidden: hidden width of the DCT MLP.
         use_dct: apply the DCT offsets: in training (offset loss, the CSD pose path) and
             at inference (:meth:`ReferenceModel.register` can override it there).
@@ -193,6 +198,7 @@ class ModelConfig:
     train_patches: int = 32
     test_patches: int = 64
     per_patch: int = 4
+    fine_window: int = 1
     dct_hidden: int = 64
     use_dct: bool = True
     coarse_prior_sigma: float = 0.0
@@ -244,6 +250,8 @@ class ModelConfig:
             raise ValueError(f"coarse_pnp: expected >= 0 pixels, got {self.coarse_pnp!r}")
         if not self.coarse_rank >= 0:
             raise ValueError(f"coarse_rank: expected >= 0 pixels, got {self.coarse_rank!r}")
+        if self.fine_window < 1 or self.fine_window % 2 == 0:
+            raise ValueError(f"fine_window: expected an odd number >= 1, got {self.fine_window!r}")
         if not self.fine_subpixel >= 0:
             raise ValueError(f"fine_subpixel: expected >= 0, got {self.fine_subpixel!r}")
         self.fine_verify = tuple(float(r) for r in self.fine_verify)

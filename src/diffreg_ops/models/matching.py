@@ -286,11 +286,49 @@ class Correspondences(NamedTuple):
     patch_pair: torch.Tensor
 
 
-def patch_pixels(patch_idx: torch.Tensor, hf: int, wf: int, cells: int) -> torch.Tensor:
-    """Fine-pixel indices of patches: :math:`(B, K)` patches -> :math:`(B, K, cells^2)`."""
-    pw = wf // cells
-    pr, pc = patch_idx // pw, patch_idx % pw
-    dr = torch.arange(cells, device=patch_idx.device)
+def patch_pixels(
+    patch_idx: torch.Tensor, hf: int, wf: int, cells: int, window: int = 1
+) -> torch.Tensor:
+    """Fine-pixel indices of patches, or of windows of patches centred on them.
+
+    With ``window = 1`` these are the patch's own ``cells x cells`` fine pixels. A larger
+    (odd) ``window`` gives the ``window x window`` patches centred on it, moved inward at
+    the image's border so that every window holds the same number of pixels. The points of
+    a node's group spread wider than one image patch: on the ground-truth patch pairs of
+    the shipped model, 39 % of the visible points project inside their patch and 95 %
+    inside the 3 x 3 patches around it (docs/models.rst), so a fine level that only looks
+    inside the patch cannot place the others.
+
+    Args:
+        patch_idx: :math:`(B, K)` int64 patch indices (row-major over the
+            ``(hf / cells) x (wf / cells)`` patches).
+        hf: fine-grid rows.
+        wf: fine-grid columns.
+        cells: fine pixels along a patch side.
+        window: patches along the window's side, odd, at most the patch grid's smaller side.
+
+    Returns:
+        :math:`(B, K, S)` int64 fine-pixel indices, ``S = (window cells)^2``, row-major
+        inside each window.
+
+    Raises:
+        ValueError: an even or too large ``window``.
+
+    Example:
+        >>> patch_pixels(torch.tensor([[0]]), 4, 4, 2).tolist()
+        [[[0, 1, 4, 5]]]
+        >>> patch_pixels(torch.tensor([[0]]), 6, 6, 2, window=3).shape  # moved inward
+        torch.Size([1, 1, 36])
+    """
+    ph, pw = hf // cells, wf // cells
+    if window < 1 or window % 2 == 0 or window > min(ph, pw):
+        raise ValueError(
+            f"window: expected an odd number of patches in [1, {min(ph, pw)}], got {window}"
+        )
+    half = window // 2
+    pr = (patch_idx // pw - half).clamp(0, ph - window)
+    pc = (patch_idx % pw - half).clamp(0, pw - window)
+    dr = torch.arange(window * cells, device=patch_idx.device)
     rows = pr[..., None, None] * cells + dr[:, None]
     cols = pc[..., None, None] * cells + dr[None, :]
     return (rows * wf + cols).flatten(-2)

@@ -326,7 +326,7 @@ class ReferenceModel(nn.Module):
         coarse_score: torch.Tensor,
     ) -> tuple[Correspondences, torch.Tensor, torch.Tensor]:
         cells = ImageEncoder.patch // ImageEncoder.stride
-        pixel_sets = patch_pixels(patch_idx, *e.fine_shape, cells)
+        pixel_sets = patch_pixels(patch_idx, *e.fine_shape, cells, self.config.fine_window)
         groups = e.groups
         point_sets = torch.gather(groups, 1, node_idx[..., None].expand(-1, -1, groups.shape[-1]))
         corr = fine_match(
