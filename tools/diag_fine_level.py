@@ -10,6 +10,8 @@ On held-out or validation pairs, with the 3-D verification off (the learnt path:
 * what the DCT offsets do to the predicted matches (the points whose pixel has depth): the
   offsets' length, and the 3-D distance of the point from its pixel lifted with the true
   depth under the true pose (IR's test, 5 cm) without and with the offset;
+* where the visible points of the ground-truth patch pairs' groups project: the share
+  inside their image patch, and inside the 3 x 3 patches around it (``fine_window = 3``);
 * RR (bootstrap 95 % interval over pairs) of the coarse PnP's pose alone, of the full path,
   and of the full path with each fine match's pixel replaced by its point's true
   projection (an oracle of the fine level's precision, the same points kept)::
@@ -73,7 +75,13 @@ def main() -> None:
         data_cfg.test_root = args.root
     data = make_dataset(data_cfg, "test")
     model, _ = load_checkpoint(args.checkpoint)
-    keys = ("coarse_pnp", "verify_candidates", "verify_threshold", "ransac_hypotheses")
+    keys = (
+        "coarse_pnp",
+        "verify_candidates",
+        "verify_threshold",
+        "ransac_hypotheses",
+        "fine_window",
+    )
     model.config = dataclasses.replace(
         model.config, coarse_verify=0.0, fine_verify=(), **{k: getattr(model_cfg, k) for k in keys}
     )
@@ -82,7 +90,18 @@ def main() -> None:
         ap.error("the config's coarse_pnp is 0: this diagnoses the coarse-PnP path")
     gen = torch.Generator().manual_seed(0)
     errors: dict[str, list[torch.Tensor]] = {
-        k: [] for k in ("fine", "centre", "o_fine", "o_centre", "offset", "raw_3d", "dct_3d")
+        k: []
+        for k in (
+            "fine",
+            "centre",
+            "o_fine",
+            "o_centre",
+            "offset",
+            "raw_3d",
+            "dct_3d",
+            "in_patch",
+            "in_window",
+        )
     }
     evs = {k: RegistrationEvaluator() for k in ("coarse PnP alone", "full path", "oracle pixels")}
     stride, patch = ImageEncoder.stride, ImageEncoder.patch
@@ -155,6 +174,16 @@ def main() -> None:
             ocentre = patch_centre_pixels(torch.gather(opi, 1, oc.patch_pair), width, patch)
             errors["o_fine"].append((oc.pixels.expand(n, -1, -1) - otruth).norm(dim=-1)[ovis])
             errors["o_centre"].append((ocentre - otruth).norm(dim=-1)[ovis])
+            # where the ground-truth pairs' group points project: inside the patch, or
+            # inside the 3 x 3 patches around it (fine_window = 3)
+            members = torch.gather(e.groups, 1, oni[..., None].expand(-1, -1, e.groups.shape[-1]))
+            gx = torch.gather(b.points, 1, members.flatten(1)[..., None].expand(-1, -1, 3))
+            guv, _ = project_points(gx, b.K, b.R, b.t)
+            gvis = nearest_pixel_visibility(gx, b.depth, b.K, b.R, b.t, 0.05).visible
+            gcentre = patch_centre_pixels(opi, width, patch).repeat_interleave(members.shape[-1], 1)
+            off_centre = (guv - gcentre).abs().amax(dim=-1)[gvis]
+            errors["in_patch"].append((off_centre <= patch / 2).float())
+            errors["in_window"].append((off_centre <= 3 * patch / 2).float())
         for name, sol in zip(evs, (seed, full, oracle), strict=True):
             rmse = registration_rmse(b.points, sol.R, sol.t, b.R, b.t)
             for i, scene in enumerate(b.scene):
@@ -166,6 +195,12 @@ def main() -> None:
     print(f"  predicted pairs, patch centre    {_quantiles(err['centre'])}")
     print(f"  ground-truth pairs, fine match   {_quantiles(err['o_fine'])}")
     print(f"  ground-truth pairs, patch centre {_quantiles(err['o_centre'])}")
+
+    print(
+        f"visible points of the ground-truth pairs' groups: {100 * err['in_patch'].mean():.1f} %"
+        f" project inside their patch, {100 * err['in_window'].mean():.1f} % inside the 3 x 3"
+        " patches around it"
+    )
 
     def _metres(x: torch.Tensor) -> str:
         q = (100 * torch.quantile(x, torch.tensor([0.25, 0.5, 0.75]))).tolist()
