@@ -1,4 +1,4 @@
-"""The fine level's window: a patch pair's points matched against the 3 x 3 patches around it."""
+"""The fine level's window (3 x 3 patches around a patch pair's patch) and its pixel geometry."""
 
 from __future__ import annotations
 
@@ -8,7 +8,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from diffreg_ops.data import SyntheticPairs
-from diffreg_ops.models import ModelConfig, ReferenceModel, patch_pixels
+from diffreg_ops.models import ModelConfig, PixelGeometry, ReferenceModel, patch_pixels
+from diffreg_ops.models.geometric import _camera_points
 from diffreg_ops.models.matching import _patch_of_fine
 from diffreg_ops.models.train import PreparedPairs
 
@@ -90,3 +91,40 @@ def test_a_windowed_model_trains_and_matches_outside_the_patch() -> None:
     dr, dc = row - patch // 8, col - patch % 8
     assert bool(((dr.abs() <= 2) & (dc.abs() <= 2)).all())
     assert bool(((dr != 0) | (dc != 0)).any())
+
+
+def test_pixel_geometry_describes_each_pixel_from_its_nearest_lifted_points() -> None:
+    torch.manual_seed(0)
+    K = torch.tensor([[[20.0, 0, 7.5], [0, 20, 7.5], [0, 0, 1]]], dtype=torch.float64)
+    depth = 2.0 + torch.rand(1, 1, 16, 16, dtype=torch.float64)
+    depth[0, 0, :4, :4] = 0.0  # the first 2 x 2 fine pixels have no depth
+    geo = PixelGeometry(6, 0.1, k=1).double()
+    torch.nn.init.normal_(geo.out.weight)
+    # the lifted cloud is the fine pixels themselves, shuffled: each pixel's neighbour is itself
+    pixels = _camera_points(depth, K, 2).flatten(1, 2)
+    order = torch.randperm(64)
+    feats = torch.randn(1, 64, 6, dtype=torch.float64)
+    h = geo(depth, K, pixels[:, order], feats[:, order], stride=2)
+    own = geo.out(geo.aggregate(feats, pixels, pixels, torch.arange(64)[None, :, None]))
+    valid = (depth[0, 0, ::2, ::2] > 0).reshape(-1)
+    assert torch.allclose(h[0, valid], own[0, valid])
+    assert int((~valid).sum()) == 4 and not h[0, ~valid].any()
+
+
+def test_pixel_geometry_starts_at_zero_and_learns() -> None:
+    torch.manual_seed(0)
+    b = PreparedPairs(SyntheticPairs(1, 2, seed=3, height=48, width=64), 256).batch([0, 1])
+    plain = ReferenceModel(ModelConfig(**TINY))
+    geo = ReferenceModel(ModelConfig(**TINY, fine_geometry=True))
+    missing, _ = geo.load_state_dict(plain.state_dict(), strict=False)
+    assert missing and all(k.startswith("pixel_geometry.") for k in missing)
+    args = (b.image, b.points, b.K, b.depth)
+    a = plain.encode(*args, generator=torch.Generator().manual_seed(0))
+    c = geo.encode(*args, generator=torch.Generator().manual_seed(0))
+    assert torch.equal(a.fine_2d, c.fine_2d)  # zero at the start: a trained model is unchanged
+    out = geo(*args, b.R, b.t, generator=torch.Generator().manual_seed(0))
+    out.loss.backward()
+    assert geo.pixel_geometry is not None
+    assert float(geo.pixel_geometry.out.weight.grad.abs().sum()) > 0
+    with pytest.raises(ValueError, match="fine_geometry"):
+        ModelConfig(fine_geometry=True)  # an RGB model has no lifted pixels

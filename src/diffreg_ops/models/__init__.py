@@ -16,7 +16,7 @@ from .encoders import (
     knn,
 )
 from .evaluation import evaluate, evaluate_config
-from .geometric import DistanceEmbedding, lift_patches, lift_pixels
+from .geometric import DistanceEmbedding, PixelGeometry, lift_patches, lift_pixels
 from .learned_prior import (
     PixelLatents,
     PriorConfig,
@@ -65,6 +65,7 @@ __all__ = [
     "ModelConfig",
     "ModelOutput",
     "PatchOverlaps",
+    "PixelGeometry",
     "PixelLatents",
     "PointEncoder",
     "PointFeatures",

@@ -99,6 +99,9 @@ class ModelConfig:
         train_patches: ground-truth patch pairs per sample during training.
         test_patches: predicted patch pairs per sample at inference.
         per_patch: correspondences per patch pair.
+        fine_geometry: RGB-D only: add to each fine pixel's feature a description of its
+            lifted point from the point features of the lifted pixels around it
+            (:class:`~diffreg_ops.models.PixelGeometry`; new weights, zero at the start).
         fine_window: the fine level matches a patch pair's points against the fine pixels
             of the ``fine_window x fine_window`` image patches centred on its patch (odd;
             1: the patch alone; :func:`~diffreg_ops.models.patch_pixels`). Training and
@@ -199,6 +202,7 @@ class ModelConfig:
     test_patches: int = 64
     per_patch: int = 4
     fine_window: int = 1
+    fine_geometry: bool = False
     dct_hidden: int = 64
     use_dct: bool = True
     coarse_prior_sigma: float = 0.0
@@ -250,6 +254,8 @@ class ModelConfig:
             raise ValueError(f"coarse_pnp: expected >= 0 pixels, got {self.coarse_pnp!r}")
         if not self.coarse_rank >= 0:
             raise ValueError(f"coarse_rank: expected >= 0 pixels, got {self.coarse_rank!r}")
+        if self.fine_geometry and self.image_input != "rgbd":
+            raise ValueError("fine_geometry: needs image_input = 'rgbd' (lifted pixels)")
         if self.fine_window < 1 or self.fine_window % 2 == 0:
             raise ValueError(f"fine_window: expected an odd number >= 1, got {self.fine_window!r}")
         if not self.fine_subpixel >= 0:

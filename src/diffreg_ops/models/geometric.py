@@ -8,6 +8,8 @@ another frame. Two things follow, both invariant to the unknown pose:
   :func:`lift_pixels` a cloud of lifted pixels, so that one point encoder (shared
   weights, relative coordinates only) describes the local shape around an image patch and
   around a point node alike;
+* :class:`PixelGeometry` describes every fine pixel from the point features of the lifted
+  pixels around it, so that the fine level too compares like with like;
 * :class:`DistanceEmbedding` turns the pairwise distances between the tokens of one side
   (image patch centres, or point nodes) into per-head attention biases, in the manner of
   GeoTransformer's geometric structure embedding: distances do not change under a rigid
@@ -26,8 +28,9 @@ from torch import nn
 
 from .._checks import check_shape
 from ._geometry import image_rays
+from .encoders import _LocalAggregation, knn
 
-__all__ = ["DistanceEmbedding", "lift_patches", "lift_pixels"]
+__all__ = ["DistanceEmbedding", "PixelGeometry", "lift_patches", "lift_pixels"]
 
 
 def _camera_points(depth: torch.Tensor, K: torch.Tensor, cell: int) -> torch.Tensor:
@@ -136,6 +139,82 @@ def lift_pixels(
         idx = torch.multinomial(w, num, replacement=count < num, generator=generator)
         out.append(pts[i, idx.to(pts.device)])
     return torch.stack(out)
+
+
+class PixelGeometry(nn.Module):
+    r"""Fine pixel features in the point encoder's space, from the lifted pixels around them.
+
+    Each fine pixel (every ``stride`` pixels) is lifted with its depth to :math:`q_i`, and
+    described like a point of the cloud is by the point encoder's aggregation (a learnt
+    MLP on the neighbour's feature and relative position, max over neighbours), over its
+    ``k`` nearest points of the lifted-pixel cloud :math:`l_j` whose features :math:`f_j`
+    the (shared) point encoder computed:
+    :math:`h_i = \max_j \mathrm{MLP}([f_j, (l_j - q_i) / r])`, then a linear map that
+    starts at zero (a model trained without it is unchanged). The RGB-D model adds
+    :math:`h_i` to the image encoder's fine feature, so the fine level matches a pixel to
+    a point by a description of the same kind on both sides, as the coarse level does
+    (docs/models.rst). Pixels without depth get zero.
+
+    Args:
+        dim: feature channels (the point encoder's fine channels).
+        radius: metres; relative positions are divided by it.
+        k: lifted neighbours of each pixel.
+
+    Raises:
+        ValueError: non-positive sizes.
+
+    Example:
+        >>> geo = PixelGeometry(8, 0.1)
+        >>> K = torch.tensor([[[20.0, 0, 7.5], [0, 20, 7.5], [0, 0, 1]]])
+        >>> depth = torch.full((1, 1, 16, 16), 2.0)
+        >>> lifted = lift_pixels(depth, K, 20)
+        >>> geo(depth, K, lifted, torch.randn(1, 20, 8), stride=2).shape
+        torch.Size([1, 64, 8])
+    """
+
+    def __init__(self, dim: int, radius: float, k: int = 4) -> None:
+        super().__init__()
+        if dim < 1 or k < 1 or not radius > 0:
+            raise ValueError("PixelGeometry: dim, k and radius must be positive")
+        self.k = k
+        self.aggregate = _LocalAggregation(dim, dim, radius)
+        self.out = nn.Linear(dim, dim)
+        nn.init.zeros_(self.out.weight)
+        nn.init.zeros_(self.out.bias)
+
+    def forward(
+        self,
+        depth: torch.Tensor,
+        K: torch.Tensor,
+        lifted: torch.Tensor,
+        lifted_features: torch.Tensor,
+        stride: int = 2,
+    ) -> torch.Tensor:
+        """Describe the fine pixels.
+
+        Args:
+            depth: :math:`(B, 1, H, W)` depth, ``<= 0`` where missing.
+            K: :math:`(B, 3, 3)` intrinsics.
+            lifted: :math:`(B, N, 3)` the lifted-pixel cloud (:func:`lift_pixels`).
+            lifted_features: :math:`(B, N, C)` its point features.
+            stride: the fine grid's step in pixels.
+
+        Returns:
+            :math:`(B, (H / s) (W / s), C)` features of the fine pixels (row-major).
+
+        Raises:
+            ShapeError: shapes that do not agree.
+        """
+        dims = check_shape(depth, "depth", ("B", 1, "H", "W"))
+        check_shape(K, "K", ("B", 3, 3), dims)
+        check_shape(lifted, "lifted", ("B", "N", 3), dims)
+        check_shape(lifted_features, "lifted_features", ("B", "N", "C"), dims)
+        pixels = _camera_points(depth, K, stride).flatten(1, 2)  # (B, Q, 3)
+        k = min(self.k, lifted.shape[1])
+        with torch.no_grad():  # one sample at a time: a (Q, N) distance matrix each
+            nb = torch.cat([knn(pixels[i : i + 1], lifted[i : i + 1], k) for i in range(dims["B"])])
+        h = self.out(self.aggregate(lifted_features, lifted, pixels, nb))
+        return h * (pixels[..., 2:] > 0).to(h.dtype)
 
 
 class DistanceEmbedding(nn.Module):

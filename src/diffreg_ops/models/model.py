@@ -38,7 +38,7 @@ from .attention import CoarseAttention
 from .coarse_pose import coarse_pnp, rank_by_pose
 from .config import ModelConfig
 from .encoders import ImageEncoder, PointEncoder
-from .geometric import lift_patches, lift_pixels
+from .geometric import PixelGeometry, lift_patches, lift_pixels
 from .learned_prior import load_trained_prior
 from .matching import (
     Correspondences,
@@ -222,6 +222,7 @@ class ReferenceModel(nn.Module):
             offsets=cfg.geometric_embedding == "offset",
         )
         self.dct = DeformableCorrespondenceTuning(cfg.fine_dim, cfg.fine_dim, cfg.dct_hidden)
+        self.pixel_geometry = PixelGeometry(cfg.fine_dim, cfg.radius) if cfg.fine_geometry else None
         if prior is not None and latent_fn is None:
             raise ValueError("latent_fn: required with a custom prior")
         self._prior, self._latent_fn = prior, latent_fn
@@ -288,6 +289,7 @@ class ReferenceModel(nn.Module):
         patch_rays = image_rays(
             image.shape[-2], image.shape[-1], K, image, ImageEncoder.patch
         ).flatten(1, 2)
+        fine_2d = img.fine.flatten(2).transpose(1, 2)
         patch_valid = centres = None
         if rgbd:
             assert depth is not None
@@ -296,7 +298,12 @@ class ReferenceModel(nn.Module):
                 depth, K, points.shape[1], stride=ImageEncoder.stride, generator=generator
             )
             # the same point encoder describes the lifted pixels around each patch centre
-            c2 = c2 + self.point_encoder(lifted, centres, patch_valid).coarse
+            lifted_features = self.point_encoder(lifted, centres, patch_valid)
+            c2 = c2 + lifted_features.coarse
+            if self.pixel_geometry is not None:
+                fine_2d = fine_2d + self.pixel_geometry(
+                    depth, K, lifted, lifted_features.fine, ImageEncoder.stride
+                )
         if self.config.coarse_layers > 0:
             if rgbd:
                 c2, c3 = self.coarse_attention(c2, centres, c3, pts.nodes, patch_valid)
@@ -307,7 +314,7 @@ class ReferenceModel(nn.Module):
         return Encoding(
             coarse_2d=F.normalize(c2, dim=-1),
             coarse_3d=F.normalize(c3, dim=-1),
-            fine_2d=img.fine.flatten(2).transpose(1, 2),
+            fine_2d=fine_2d,
             fine_3d=pts.fine,
             groups=pts.groups,
             nodes=pts.nodes,
