@@ -109,6 +109,12 @@ def test_pixel_geometry_describes_each_pixel_from_its_nearest_lifted_points() ->
     valid = (depth[0, 0, ::2, ::2] > 0).reshape(-1)
     assert torch.allclose(h[0, valid], own[0, valid])
     assert int((~valid).sum()) == 4 and not h[0, ~valid].any()
+    # gain scales the output (a learning-rate multiplier of the zero-initialised map)
+    loud = PixelGeometry(6, 0.1, k=1, gain=10.0).double()
+    loud.load_state_dict(geo.state_dict())
+    assert torch.allclose(loud(depth, K, pixels[:, order], feats[:, order]), 10 * h)
+    with pytest.raises(ValueError, match="gain"):
+        PixelGeometry(6, 0.1, gain=0.0)
 
 
 def test_pixel_geometry_starts_at_zero_and_learns() -> None:

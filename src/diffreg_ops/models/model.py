@@ -222,7 +222,9 @@ class ReferenceModel(nn.Module):
             offsets=cfg.geometric_embedding == "offset",
         )
         self.dct = DeformableCorrespondenceTuning(cfg.fine_dim, cfg.fine_dim, cfg.dct_hidden)
-        self.pixel_geometry = PixelGeometry(cfg.fine_dim, cfg.radius) if cfg.fine_geometry else None
+        self.pixel_geometry = (
+            PixelGeometry(cfg.fine_dim, cfg.radius, gain=10.0) if cfg.fine_geometry else None
+        )
         if prior is not None and latent_fn is None:
             raise ValueError("latent_fn: required with a custom prior")
         self._prior, self._latent_fn = prior, latent_fn
