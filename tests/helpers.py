@@ -1,5 +1,5 @@
 """Test helpers: a gradcheck wrapper, comparison tolerances per dtype, exact ray casts, the
-examples of the docs, a counter of host synchronisations."""
+examples of the docs, a counter of host synchronisations, a tiny RGB-D reference model."""
 
 from __future__ import annotations
 
@@ -14,6 +14,24 @@ import torch
 from torch.utils._python_dispatch import TorchDispatchMode
 
 from diffreg_ops.data import SyntheticScene
+
+#: A tiny RGB-D :class:`~diffreg_ops.models.ModelConfig` (no CSD term) for 48 x 64 pairs.
+TINY_RGBD: dict[str, Any] = dict(
+    image_input="rgbd",
+    coarse_dim=16,
+    fine_dim=8,
+    image_width=8,
+    num_nodes=16,
+    group_size=8,
+    knn=8,
+    train_patches=8,
+    test_patches=8,
+    per_patch=2,
+    dct_hidden=16,
+    ransac_hypotheses=32,
+    train_hypotheses=32,
+    gamma=0.0,
+)
 
 
 def gradcheck(fn: Callable[..., object], inputs: Sequence[torch.Tensor], **kwargs: float) -> bool:

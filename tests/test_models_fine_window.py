@@ -13,22 +13,7 @@ from diffreg_ops.models.geometric import _camera_points
 from diffreg_ops.models.matching import _patch_of_fine
 from diffreg_ops.models.train import PreparedPairs
 
-TINY = dict(
-    image_input="rgbd",
-    coarse_dim=16,
-    fine_dim=8,
-    image_width=8,
-    num_nodes=16,
-    group_size=8,
-    knn=8,
-    train_patches=8,
-    test_patches=8,
-    per_patch=2,
-    dct_hidden=16,
-    ransac_hypotheses=32,
-    train_hypotheses=32,
-    gamma=0.0,
-)
+from .helpers import TINY_RGBD as TINY
 
 
 def test_window_one_is_the_patch_itself() -> None:

@@ -18,6 +18,8 @@ from diffreg_ops.models import (
 from diffreg_ops.models._geometry import fine_grid
 from diffreg_ops.models.train import PreparedPairs
 
+from .helpers import TINY_RGBD as TINY
+
 
 def _sets(seed: int = 0):  # type: ignore[no-untyped-def]
     g = torch.Generator().manual_seed(seed)
@@ -91,24 +93,6 @@ def test_subpixel_pixels_pick_each_match_points_expectation() -> None:
         k = int(corr.patch_pair[0, m])
         j = int((point_sets[0, k] == corr.point_idx[0, m]).nonzero()[0])
         assert torch.equal(pix[0, m], expected[0, k, j])
-
-
-TINY = dict(
-    image_input="rgbd",
-    coarse_dim=16,
-    fine_dim=8,
-    image_width=8,
-    num_nodes=16,
-    group_size=8,
-    knn=8,
-    train_patches=8,
-    test_patches=8,
-    per_patch=2,
-    dct_hidden=16,
-    ransac_hypotheses=32,
-    train_hypotheses=32,
-    gamma=0.0,
-)
 
 
 def test_training_adds_the_weighted_subpixel_loss_and_register_uses_the_expectation() -> None:
