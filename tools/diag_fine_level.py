@@ -31,6 +31,7 @@ from diffreg_ops.camera import backproject_pixels, project_points
 from diffreg_ops.data.clouds import nearest_pixel_visibility
 from diffreg_ops.metrics import RegistrationEvaluator, registration_rmse
 from diffreg_ops.models import coarse_pnp, load_checkpoint, load_config, patch_centre_pixels
+from diffreg_ops.models._geometry import gather
 from diffreg_ops.models.encoders import ImageEncoder
 from diffreg_ops.models.evaluation import _best_overlap
 from diffreg_ops.models.matching import dual_softmax, subpixel_expectation, subpixel_pixels
@@ -176,11 +177,10 @@ def main() -> None:
             errors["o_centre"].append((ocentre - otruth).norm(dim=-1)[ovis])
             # where the ground-truth pairs' group points project: inside the patch, or
             # inside the 3 x 3 patches around it (fine_window = 3)
-            members = torch.gather(e.groups, 1, oni[..., None].expand(-1, -1, e.groups.shape[-1]))
-            gx = torch.gather(b.points, 1, members.flatten(1)[..., None].expand(-1, -1, 3))
+            gx = gather(b.points, gather(e.groups, oni).flatten(1))  # (B, K G, 3)
             guv, _ = project_points(gx, b.K, b.R, b.t)
             gvis = nearest_pixel_visibility(gx, b.depth, b.K, b.R, b.t, 0.05).visible
-            gcentre = patch_centre_pixels(opi, width, patch).repeat_interleave(members.shape[-1], 1)
+            gcentre = patch_centre_pixels(opi, width, patch).repeat_interleave(cfg.group_size, 1)
             off_centre = (guv - gcentre).abs().amax(dim=-1)[gvis]
             errors["in_patch"].append((off_centre <= patch / 2).float())
             errors["in_window"].append((off_centre <= 3 * patch / 2).float())

@@ -295,7 +295,7 @@ def patch_pixels(
     (odd) ``window`` gives the ``window x window`` patches centred on it, moved inward at
     the image's border so that every window holds the same number of pixels. The points of
     a node's group spread wider than one image patch: on the ground-truth patch pairs of
-    the shipped model, 39 % of the visible points project inside their patch and 95 %
+    the shipped model, 38 % of the visible points project inside their patch and 94 %
     inside the 3 x 3 patches around it (docs/models.rst), so a fine level that only looks
     inside the patch cannot place the others.
 
