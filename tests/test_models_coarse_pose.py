@@ -200,3 +200,39 @@ def test_coarse_pnp_is_an_inference_key_that_must_be_non_negative() -> None:
         ModelConfig(coarse_pnp=-1.0)
     with pytest.raises(ValueError, match="fine_subpixel"):
         ModelConfig(fine_subpixel=-1.0)
+
+
+def test_register_passes_the_seed_mode_and_the_match_weights_to_the_fine_pnp(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    torch.manual_seed(0)
+    b = PreparedPairs(SyntheticPairs(1, 1, seed=3, height=48, width=64), 256).batch([0])
+    model = ReferenceModel(ModelConfig(**TINY, coarse_pnp=16.0, coarse_verify=0.0)).eval()
+    real_ransac = model_module.pnp_ransac
+    calls: list[dict] = []
+
+    def ransac(*args, **kw):  # type: ignore[no-untyped-def]
+        calls.append(kw)
+        return real_ransac(*args, **kw)
+
+    monkeypatch.setattr(model_module, "pnp_ransac", ransac)
+    outs = {}
+    for seed_mode, weighted in [("refine", False), ("hypothesis", True)]:
+        model.config = ModelConfig(
+            **TINY, coarse_pnp=16.0, coarse_seed=seed_mode, fine_weighted=weighted
+        )
+        outs[seed_mode] = model.register(
+            b.image, b.points, b.K, b.depth, generator=torch.Generator().manual_seed(0)
+        )
+    refine, hypothesis = calls[-2], calls[-1]
+    # "refine": the coarse pose is refined from, unweighted; "hypothesis": drawn hypotheses
+    # must beat it, and the refinement weighs each inlier by its match weight
+    assert refine["draw"] is False and refine["weights"] is None
+    assert hypothesis["draw"] is True and hypothesis["pose_init"] is not None
+    torch.testing.assert_close(hypothesis["weights"], outs["hypothesis"].weight)
+    for key in ("coarse_seed", "fine_weighted"):
+        from diffreg_ops.models.config import INFERENCE_KEYS
+
+        assert key in INFERENCE_KEYS
+    with pytest.raises(ValueError, match="coarse_seed"):
+        ModelConfig(coarse_seed="best")

@@ -139,6 +139,75 @@ def test_pose_init_skips_the_hypotheses_and_refines_from_that_pose() -> None:
         dro.pnp_ransac(x, uv, K, pose_init=(R.float(), t.float()))
 
 
+def test_pose_init_as_the_hypothesis_to_beat() -> None:
+    x, uv, K, R, t, out = with_outliers(0.4, B=3, N=120, seed=6)
+    # a wrong pose for sample 0 (20 degrees off), a rough but right one for the others
+    wrong = dro.axis_angle_to_matrix(torch.tensor([[0.35, 0.0, 0.0]], dtype=F64))
+    dR = dro.axis_angle_to_matrix(torch.tensor([[0.0, 0.002, 0.0]], dtype=F64))
+    R0 = torch.cat([wrong @ R[:1], dR @ R[1:]])
+    init = (R0, t.clone())
+    refined = dro.pnp_ransac(x, uv, K, threshold=6.0, pose_init=init)
+    g = torch.Generator().manual_seed(0)
+    state = g.get_state()
+    drawn = dro.pnp_ransac(x, uv, K, threshold=6.0, pose_init=init, draw=True, generator=g)
+    assert not torch.equal(g.get_state(), state)  # hypotheses were drawn
+    err_refined = dro.rotation_angle_between(refined.R, R)
+    err_drawn = dro.rotation_angle_between(drawn.R, R)
+    # the refinement alone stays away from the truth where the given pose was wrong; a
+    # drawn hypothesis that more correspondences agree with replaces it
+    assert float(err_refined[0]) > 5.0 and float(err_drawn[0]) < 0.3
+    assert int(drawn.num_inliers[0]) > int(refined.num_inliers[0])
+    assert not bool((drawn.inliers & out).any()) and bool(drawn.converged.all())
+    # where the given pose was right, the same pose comes out either way
+    torch.testing.assert_close(drawn.R[1:], refined.R[1:], atol=1e-6, rtol=0)
+    # the given pose is scored as a hypothesis: against a single worse draw it is kept,
+    # and the result is the refinement from it
+    one = dro.pnp_ransac(
+        x[1:], uv[1:], K, threshold=6.0, pose_init=(R0[1:], t[1:]), draw=True,
+        num_hypotheses=1, generator=torch.Generator().manual_seed(0),
+    )  # fmt: skip
+    torch.testing.assert_close(one.R, refined.R[1:], atol=1e-9, rtol=0)
+    assert torch.equal(one.inliers, refined.inliers[1:])
+    with pytest.raises(ValueError, match="draw"):
+        dro.pnp_ransac(x, uv, K, draw=False)
+
+
+def test_weights_weigh_the_refinement_and_get_gradients() -> None:
+    x, uv, K, R, t, out = with_outliers(0.3, B=2, N=100, seed=8)
+    # a biased third of the inliers: 4 px off, inside the threshold
+    biased = torch.zeros_like(out)
+    biased[:, 1::3] = True
+    biased &= ~out
+    uv = torch.where(biased[..., None], uv + 4.0, uv)
+    init = (R, t)
+    plain = dro.pnp_ransac(x, uv, K, threshold=8.0, pose_init=init)
+    ones = dro.pnp_ransac(
+        x, uv, K, threshold=8.0, pose_init=init, weights=torch.ones_like(x[..., 0])
+    )
+    torch.testing.assert_close(ones.R, plain.R, atol=1e-12, rtol=0)
+    assert torch.equal(ones.inliers, plain.inliers)
+    # the biased matches weighed down: the pose moves towards the truth
+    w = torch.where(biased, 0.01, 1.0).to(F64).requires_grad_()
+    weighed = dro.pnp_ransac(x, uv, K, threshold=8.0, pose_init=init, weights=w)
+    # (near the refinement on the unbiased inliers alone, far from the unweighted one)
+    alone = dro.pnp_ransac(x, uv, K, threshold=8.0, pose_init=init, mask=~biased)
+    near = (weighed.t - alone.t).norm(dim=-1)
+    assert bool((near < 0.05 * (plain.t - alone.t).norm(dim=-1)).all())
+    err_plain = dro.rotation_angle_between(plain.R, R) + (plain.t - t).norm(dim=-1)
+    err_weighed = dro.rotation_angle_between(weighed.R, R) + (weighed.t - t).norm(dim=-1)
+    assert bool((err_weighed < err_plain).all())
+    # differentiable wrt the inliers' weights only
+    (weighed.t.sum() + weighed.rvec.sum()).backward()
+    assert w.grad is not None
+    assert bool((w.grad[~weighed.inliers] == 0).all()) and bool(
+        (w.grad[weighed.inliers] != 0).any()
+    )
+    with pytest.raises(dro.ShapeError, match="weights"):
+        dro.pnp_ransac(x, uv, K, pose_init=init, weights=w[:, :10].detach())
+    with pytest.raises(ValueError, match="weights"):
+        dro.pnp_ransac(x, uv, K, pose_init=init, weights=w.detach().float())
+
+
 def test_mask_excludes_correspondences_like_dropping_them() -> None:
     x, uv, K, R, t, _ = with_outliers(0.3, B=2, N=80, seed=7)
     keep = torch.ones(2, 80, dtype=torch.bool)

@@ -100,6 +100,8 @@ def pnp_ransac(
     chunk_elements: int = 1 << 22,
     pose_init: tuple[torch.Tensor, torch.Tensor] | None = None,
     mask: torch.Tensor | None = None,
+    draw: bool | None = None,
+    weights: torch.Tensor | None = None,
 ) -> RansacSolution:
     """Batched PnP-RANSAC with a differentiable final refinement.
 
@@ -123,11 +125,20 @@ def pnp_ransac(
         chunk_elements: hypotheses are scored in chunks of about this many (sample,
             hypothesis, point) entries, which bounds the memory.
         pose_init: ``(R (B, 3, 3), t (B, 3))``, a pose found by other means (e.g. a
-            rigid fit of depth-lifted matches, odometry): no hypotheses are drawn; the
-            refinement rounds start from this pose and its inliers.
+            rigid fit of depth-lifted matches, odometry): by default no hypotheses are
+            drawn, and the refinement rounds start from this pose and its inliers.
         mask: :math:`(B, N)` bool, the correspondences that may be inliers (e.g. those a
             depth check kept); the others are never counted nor refined on, like
             non-finite ones. Default: all.
+        draw: draw minimal-set hypotheses. Default: only without ``pose_init``. With
+            ``pose_init`` and ``draw=True``, the given pose is scored as the first
+            hypothesis, and a drawn one replaces it only where its MSAC score is lower
+            (a rough pose that may be wrong, e.g. from coarse matches, cannot then keep
+            the refinement away from a pose that more correspondences agree with).
+        weights: :math:`(B, N)` non-negative confidences of the correspondences (e.g. match
+            scores): the refinements fit the inliers with these :func:`bpnp` weights, and
+            the last one is differentiable wrt them. The hypotheses are scored
+            unweighted. Default: every inlier weighs 1.
 
     Returns:
         A :class:`RansacSolution`; gradients flow from ``R``, ``t``, ``rvec`` and ``cost`` to
@@ -162,6 +173,17 @@ def pnp_ransac(
         raise ValueError(f"confidence: must be in (0, 1), got {confidence}")
     if pose_init is not None:
         check_pose(*pose_init, ("pose_init[0]", "pose_init[1]"), dims, points_3d, "points_3d")
+    if draw is None:
+        draw = pose_init is None
+    elif not draw and pose_init is None:
+        raise ValueError("draw: False needs a pose_init to refine from")
+    if weights is not None:
+        check_shape(weights, "weights", ("B", "N"), dims)
+        if weights.dtype != points_3d.dtype or weights.device != points_3d.device:
+            raise ValueError(
+                f"weights: expected {points_3d.dtype} on {points_3d.device}, got "
+                f"{weights.dtype} on {weights.device}"
+            )
     if mask is not None:
         check_shape(mask, "mask", ("B", "N"), dims)
         if mask.dtype != torch.bool or mask.device != points_3d.device:
@@ -195,11 +217,33 @@ def pnp_ransac(
         best_count = torch.zeros(B, dtype=torch.long, device=dev)
         R0 = torch.eye(3, dtype=f64, device=dev).expand(B, 3, 3).clone()
         t0 = torch.zeros(B, 3, dtype=f64, device=dev)
-        drawn = 0
+        step = max(1, chunk_elements // max(1, B * N))
+
+        def msac(P: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+            """MSAC scores and inlier counts (B, H) of the projections P (B, H, 3, 4)."""
+            H = P.shape[1]
+            score = torch.empty(B, H, dtype=torch.float32, device=dev)
+            count = torch.empty(B, H, dtype=torch.long, device=dev)
+            for h0 in range(0, H, step):
+                proj = P[:, h0 : h0 + step] @ xh  # (B, h, 3, N)
+                z = proj[:, :, 2]
+                ok = (z > 0) & usable[:, None]
+                zs = torch.where(ok, z, torch.ones_like(z))
+                err = (proj[:, :, 0] / zs - uvf[:, :, 0]).square() + (
+                    proj[:, :, 1] / zs - uvf[:, :, 1]
+                ).square()
+                err = torch.where(ok, err, torch.full_like(err, float("inf")))
+                score[:, h0 : h0 + step] = err.clamp_max(thr2).sum(-1)
+                count[:, h0 : h0 + step] = (err < thr2).sum(-1)
+            return score, count
+
+        drawn = 0 if draw else num_hypotheses
         if pose_init is not None:
             R0 = pose_init[0].detach().to(device=dev, dtype=f64)
             t0 = pose_init[1].detach().to(device=dev, dtype=f64)
-            drawn = num_hypotheses  # no hypotheses
+            if draw:  # the given pose is the hypothesis to beat
+                s0, c0 = msac((Kd @ torch.cat([R0, t0[..., None]], -1)).float()[:, None])
+                best_score, best_count = s0[:, 0], c0[:, 0]
         while drawn < num_hypotheses:
             H = min(round_size, num_hypotheses - drawn)
             idx, repeated = _draw_minimal_sets(B, H, N, k, dev, generator)  # (B, H, k)
@@ -213,20 +257,7 @@ def pnp_ransac(
             )
             Rh, th = Rh.reshape(B, H, 3, 3), th.reshape(B, H, 3)
             P = (Kd[:, None] @ torch.cat([Rh, th[..., None]], -1)).float()  # (B, H, 3, 4)
-            score = torch.empty(B, H, dtype=torch.float32, device=dev)
-            count = torch.empty(B, H, dtype=torch.long, device=dev)
-            step = max(1, chunk_elements // max(1, B * N))
-            for h0 in range(0, H, step):
-                proj = P[:, h0 : h0 + step] @ xh  # (B, h, 3, N)
-                z = proj[:, :, 2]
-                ok = (z > 0) & usable[:, None]
-                zs = torch.where(ok, z, torch.ones_like(z))
-                err = (proj[:, :, 0] / zs - uvf[:, :, 0]).square() + (
-                    proj[:, :, 1] / zs - uvf[:, :, 1]
-                ).square()
-                err = torch.where(ok, err, torch.full_like(err, float("inf")))
-                score[:, h0 : h0 + step] = err.clamp_max(thr2).sum(-1)
-                count[:, h0 : h0 + step] = (err < thr2).sum(-1)
+            score, count = msac(P)
             if repeated is not None:  # (a set with a repeated index is not a minimal set)
                 score = torch.where(repeated, float("inf"), score)
             s_best, h_best = score.min(-1)
@@ -250,6 +281,8 @@ def pnp_ransac(
     for round_ in range(refine_rounds):
         w = inliers.to(weights_dtype)
         last = round_ == refine_rounds - 1
+        if weights is not None:
+            w = w * (weights if last else weights.detach())
         if last:
             sol = bpnp(
                 points_3d, points_2d, K, w, pose_init=(R0, t0), max_iters=max_iters, hessian=hessian

@@ -57,6 +57,8 @@ INFERENCE_KEYS = (
     "fine_verify",
     "verified_pose",
     "coarse_pnp",
+    "coarse_seed",
+    "fine_weighted",
     "coarse_rank",
     "subpixel",
     "fine_window",
@@ -69,6 +71,7 @@ ImageInput = Literal["rgb", "rgbd"]
 CSDPrior = Literal["learned", "standin"]
 GeometricEmbedding = Literal["distance", "offset"]
 VerifiedPose = Literal["bpnp", "rigid"]
+CoarseSeed = Literal["refine", "hypothesis"]
 
 
 @dataclass
@@ -144,6 +147,15 @@ class ModelConfig:
             draws no hypotheses and refines with BPnP on the fine matches it reprojects
             within ``verify_threshold``. Only 2-D / 3-D matches and the library's PnP
             layers; used when the (3-D) ``coarse_verify`` is off or switched off; 0: off.
+        coarse_seed: inference, with ``coarse_pnp``: what the coarse pose is to the fine
+            level's PnP-RANSAC. ``"refine"``: the pose it refines from (no hypotheses are
+            drawn). ``"hypothesis"``: the hypothesis to beat; the ``ransac_hypotheses``
+            minimal sets of fine matches are drawn too, scored with the same
+            ``verify_threshold``, and the best one is refined (:func:`~diffreg_ops.pnp_ransac`
+            with ``draw=True``), so a wrong coarse pose no longer decides the pose.
+        fine_weighted: inference, without the 3-D verification: the fine level's PnP
+            refinement weighs each inlier by its match weight (coarse x fine score,
+            :func:`~diffreg_ops.pnp_ransac`'s ``weights``), not 1.
         coarse_rank: inference, with ``coarse_pnp``: pixels; the patch pairs whose node
             the coarse PnP's pose projects within this distance of the patch's centre are
             matched first (:func:`~diffreg_ops.models.rank_by_pose`, the 2-D counterpart
@@ -173,7 +185,13 @@ class ModelConfig:
         coarse_neg_overlap: overlap (both sides) below which a patch pair is negative.
         alpha: weight of the metric (coarse + fine circle) loss.
         beta: weight of the offset loss.
-        gamma: weight of the CSD loss (0 disables the whole pose / CSD path).
+        gamma: weight of the CSD loss.
+        delta: weight of the pose loss: the cloud's RMSE (metres; RR's test) under the
+            training pose (RANSAC's inliers, then BPnP weighted by the match weights)
+            against the true pose, over the samples whose BPnP converged within 0.5 m.
+            Its gradient reaches the match weights and the DCT offsets through BPnP's
+            implicit backward. The training pose is solved only when ``gamma`` or
+            ``delta`` is above 0.
         csd_prior: the CSD term's prior: ``"learned"`` (the diffusion prior shipped in the
             package, :func:`~diffreg_ops.models.load_trained_prior`, on the image's own
             latents; needs diffusers) or ``"standin"``
@@ -213,6 +231,8 @@ class ModelConfig:
     fine_verify: tuple[float, ...] = ()
     verified_pose: str = "bpnp"
     coarse_pnp: float = 0.0
+    coarse_seed: str = "refine"
+    fine_weighted: bool = False
     coarse_rank: float = 0.0
     subpixel: bool = False
     fine_subpixel: float = 0.0
@@ -232,6 +252,7 @@ class ModelConfig:
     alpha: float = 1.0
     beta: float = 1.0
     gamma: float = 0.1
+    delta: float = 0.0
     csd_prior: str = "learned"
     csd_t_range: tuple[float, float] = (0.02, 0.5)
     csd_grad_clip: float = 0.1
@@ -244,6 +265,7 @@ class ModelConfig:
         check_choice(self.csd_jacobian, "csd_jacobian", Jacobian)
         check_choice(self.csd_prior, "csd_prior", CSDPrior)
         check_choice(self.verified_pose, "verified_pose", VerifiedPose)
+        check_choice(self.coarse_seed, "coarse_seed", CoarseSeed)
         if not self.coarse_prior_sigma >= 0:
             raise ValueError(f"coarse_prior_sigma: expected >= 0, got {self.coarse_prior_sigma!r}")
         if not self.coarse_verify >= 0:
@@ -258,6 +280,8 @@ class ModelConfig:
             raise ValueError("fine_geometry: needs image_input = 'rgbd' (lifted pixels)")
         if self.fine_window < 1 or self.fine_window % 2 == 0:
             raise ValueError(f"fine_window: expected an odd number >= 1, got {self.fine_window!r}")
+        if not self.delta >= 0:
+            raise ValueError(f"delta: expected >= 0, got {self.delta!r}")
         if not self.fine_subpixel >= 0:
             raise ValueError(f"fine_subpixel: expected >= 0, got {self.fine_subpixel!r}")
         self.fine_verify = tuple(float(r) for r in self.fine_verify)

@@ -7,8 +7,9 @@ patch pairs -> fine circle loss inside the ground-truth patch pairs -> fine matc
 weighted :func:`~diffreg_ops.bpnp` (exact implicit gradients) ->
 :func:`~diffreg_ops.render_depth` (``project_depth`` + ``densify_depth``, warp gradient) ->
 :class:`~diffreg_ops.ControlSideScoreDistillation`. The loss is
-``alpha (L_coarse + L_fine) + beta L_offset + gamma L_CSD``, each term averaged per sample
-and then over the batch (so data-parallel training over ``P`` processes matches one process
+``alpha (L_coarse + L_fine) + beta L_offset + gamma L_CSD`` (+ ``delta L_pose``: the
+cloud's RMSE under the BPnP pose, opt-in), each term averaged per sample and then over the
+batch (so data-parallel training over ``P`` processes matches one process
 with a ``P`` times larger batch).
 
 Inference (:meth:`ReferenceModel.register`): coarse-to-fine matching, optional DCT offsets,
@@ -62,7 +63,8 @@ class ModelOutput(NamedTuple):
     """Training losses of one batch (each a scalar; ``loss`` is the weighted total).
 
     Attributes:
-        loss: ``alpha (coarse + fine) + beta offset + gamma csd``.
+        loss: ``alpha (coarse + fine) + beta offset + gamma csd + delta pose
+            + fine_subpixel subpixel``.
         coarse: coarse circle loss.
         fine: fine circle loss.
         offset: offset loss.
@@ -70,6 +72,8 @@ class ModelOutput(NamedTuple):
         pose_converged: fraction of samples whose training BPnP converged.
         subpixel: sub-pixel loss in fine pixels
             (:func:`~diffreg_ops.models.subpixel_loss`; 0 when ``fine_subpixel = 0``).
+        pose: pose loss, metres: the cloud's RMSE under the training BPnP pose against
+            the true pose (0 when ``delta = 0``).
     """
 
     loss: torch.Tensor
@@ -79,6 +83,7 @@ class ModelOutput(NamedTuple):
     csd: torch.Tensor
     pose_converged: torch.Tensor
     subpixel: torch.Tensor
+    pose: torch.Tensor
 
 
 class Registration(NamedTuple):
@@ -163,6 +168,28 @@ def _per_sample_mean(values: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
     v = valid.to(values.dtype)
     per = (values * v).flatten(1).sum(1) / v.flatten(1).sum(1).clamp_min(1.0)
     return per.mean()
+
+
+# a sample whose training pose is this far (RMSE, metres) from the truth is a RANSAC failure:
+# BPnP's local gradient there says nothing about the matches, so the pose loss skips it
+_POSE_LOSS_CUTOFF = 0.5
+
+
+def _pose_loss(
+    points: torch.Tensor,
+    R: torch.Tensor,
+    t: torch.Tensor,
+    R_gt: torch.Tensor,
+    t_gt: torch.Tensor,
+    ok: torch.Tensor,
+) -> torch.Tensor:
+    """RMSE (metres) of the cloud ``points`` (B, N, 3) moved by ``(R, t)`` against
+    ``(R_gt, t_gt)`` (RR's test), averaged over the samples where ``ok`` and below
+    ``_POSE_LOSS_CUTOFF``; 0 without any."""
+    diff = points @ (R - R_gt).transpose(1, 2) + (t - t_gt)[:, None]
+    rmse = (diff.square().sum(-1).mean(-1) + 1e-12).sqrt()
+    counted = ok & (rmse.detach() < _POSE_LOSS_CUTOFF)
+    return (rmse * counted).sum() / counted.sum().clamp_min(1)
 
 
 class ReferenceModel(nn.Module):
@@ -499,28 +526,34 @@ class ReferenceModel(nn.Module):
             x = x + offsets
         else:  # the no-DCT model: the matched points as they are, no offset loss
             x, offset = gather(points, corr.point_idx), zero
-        csd, converged = zero, image.new_ones(())
-        if cfg.gamma > 0:
-            csd, converged = self._csd_term(image, points, K, truth, x, corr, corr_valid, generator)
+        csd, pose, converged = zero, zero, image.new_ones(())
+        if cfg.gamma > 0 or cfg.delta > 0:
+            R, t, ok = self._training_pose(K, x, corr, corr_valid, generator)
+            converged = ok.to(x.dtype).mean()
+            if cfg.gamma > 0:
+                csd = self._csd_term(image, points, K, truth, R, t, ok, generator)
+            if cfg.delta > 0:
+                pose = _pose_loss(points, R, t, R_gt, t_gt, ok)
         loss = (
             cfg.alpha * (coarse + fine)
             + cfg.beta * offset
             + cfg.gamma * csd
+            + cfg.delta * pose
             + cfg.fine_subpixel * subpixel
         )
-        return ModelOutput(loss, coarse, fine, offset, csd, converged, subpixel)
+        return ModelOutput(loss, coarse, fine, offset, csd, converged, subpixel, pose)
 
-    def _csd_term(
+    def _training_pose(
         self,
-        image: torch.Tensor,
-        points: torch.Tensor,
         K: torch.Tensor,
-        depth: torch.Tensor,
         x: torch.Tensor,
         corr: Correspondences,
         valid: torch.Tensor,
         generator: torch.Generator | None,
-    ) -> tuple[torch.Tensor, torch.Tensor]:
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The training pose: RANSAC's inliers, then BPnP weighted by the match weights
+        (differentiable wrt them and the points ``x``); ``ok`` where BPnP converged, else
+        RANSAC's pose without gradient."""
         cfg = self.config
         b, m = corr.weight.shape
         with torch.no_grad():
@@ -552,12 +585,26 @@ class ReferenceModel(nn.Module):
         ok = sol.converged & init.converged & (keep.sum(1) >= 6)
         R = torch.where(ok[:, None, None], sol.R, init.R.detach())
         t = torch.where(ok[:, None], sol.t, init.t.detach())
+        return R, t, ok
+
+    def _csd_term(
+        self,
+        image: torch.Tensor,
+        points: torch.Tensor,
+        K: torch.Tensor,
+        depth: torch.Tensor,
+        R: torch.Tensor,
+        t: torch.Tensor,
+        ok: torch.Tensor,
+        generator: torch.Generator | None,
+    ) -> torch.Tensor:
+        b = image.shape[0]
         rendered = render_depth(points, R, t, K, tuple(image.shape[-2:]), gradient="warp")
         csd = self._csd_op(image.device)
         latents = self._latent_fn(image, depth).detach()
         mask = (rendered.detach() > 0) & ok[:, None, None, None]
         out = csd(latents, rendered, mask=mask, generator=generator)
-        return out.loss / b, ok.to(x.dtype).mean()
+        return out.loss / b
 
     # -- inference ----------------------------------------------------------------------
     @torch.no_grad()
@@ -695,10 +742,11 @@ class ReferenceModel(nn.Module):
         # with a verified rigid motion, BPnP refines from it on the matches it reprojects
         # within verify_threshold (and, with fine_verify, that agree with it in 3-D);
         # otherwise PnP-RANSAC draws its own hypotheses
-        pose_init, mask = None, None
+        pose_init, mask, draw = None, None, None
         seeded = verified is not None
         if seed is not None:
             pose_init, seeded = (seed.R, seed.t), True
+            draw = cfg.coarse_seed == "hypothesis"
         if verified is not None:
             pose_init = (verified.R, verified.t)
             if cfg.fine_verify:
@@ -730,6 +778,8 @@ class ReferenceModel(nn.Module):
                 generator=generator,
                 pose_init=pose_init,
                 mask=mask,
+                draw=draw,
+                weights=corr.weight.to(x.dtype) if cfg.fine_weighted else None,
             )
             R, t, inliers, converged = sol.R, sol.t, sol.inliers, sol.converged
         return Registration(
