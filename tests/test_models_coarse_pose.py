@@ -17,6 +17,15 @@ from diffreg_ops.models import (
 from diffreg_ops.models import model as model_module
 from diffreg_ops.models.train import PreparedPairs
 
+from .helpers import TINY_RGBD
+
+TINY = {**TINY_RGBD, "verify_candidates": 16}
+
+
+def _pair():  # type: ignore[no-untyped-def]
+    """One small synthetic RGB-D pair, prepared as a batch."""
+    return PreparedPairs(SyntheticPairs(1, 1, seed=3, height=48, width=64), 256).batch([0])
+
 
 def test_patch_centre_pixels_are_the_centres_of_their_patches() -> None:
     idx = torch.arange(6 * 8)
@@ -100,7 +109,7 @@ def test_register_ranks_the_patch_pairs_by_the_coarse_pose(
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
     torch.manual_seed(0)
-    b = PreparedPairs(SyntheticPairs(1, 1, seed=3, height=48, width=64), 256).batch([0])
+    b = _pair()
     model = ReferenceModel(ModelConfig(**TINY, coarse_pnp=16.0, coarse_verify=0.0)).eval()
     gen = lambda: torch.Generator().manual_seed(0)
     plain = model.register(b.image, b.points, b.K, b.depth, generator=gen())
@@ -134,22 +143,6 @@ def test_register_ranks_the_patch_pairs_by_the_coarse_pose(
         ModelConfig(coarse_rank=-1.0)
 
 
-TINY = dict(
-    image_input="rgbd",
-    coarse_dim=16,
-    fine_dim=8,
-    image_width=8,
-    num_nodes=16,
-    group_size=8,
-    knn=8,
-    test_patches=8,
-    per_patch=2,
-    dct_hidden=16,
-    ransac_hypotheses=32,
-    verify_candidates=16,
-)
-
-
 def _calls(monkeypatch: pytest.MonkeyPatch) -> tuple[list[str], list[object]]:
     """Record coarse_pnp calls and the pose_init each pnp_ransac of register gets."""
     seen: list[str] = []
@@ -174,7 +167,7 @@ def test_register_seeds_the_fine_pnp_with_the_coarse_pose(
     monkeypatch: pytest.MonkeyPatch, coarse_verify: float
 ) -> None:
     torch.manual_seed(0)
-    b = PreparedPairs(SyntheticPairs(1, 1, seed=3, height=48, width=64), 256).batch([0])
+    b = _pair()
     model = ReferenceModel(ModelConfig(**TINY, coarse_pnp=16.0, coarse_verify=coarse_verify))
     model.eval()
     seen, inits = _calls(monkeypatch)
@@ -206,7 +199,7 @@ def test_register_passes_the_seed_mode_and_the_match_weights_to_the_fine_pnp(
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
     torch.manual_seed(0)
-    b = PreparedPairs(SyntheticPairs(1, 1, seed=3, height=48, width=64), 256).batch([0])
+    b = _pair()
     model = ReferenceModel(ModelConfig(**TINY, coarse_pnp=16.0, coarse_verify=0.0)).eval()
     real_ransac = model_module.pnp_ransac
     calls: list[dict] = []

@@ -153,9 +153,10 @@ class ModelConfig:
             minimal sets of fine matches are drawn too, scored with the same
             ``verify_threshold``, and the best one is refined (:func:`~diffreg_ops.pnp_ransac`
             with ``draw=True``), so a wrong coarse pose no longer decides the pose.
-        fine_weighted: inference, without the 3-D verification: the fine level's PnP
-            refinement weighs each inlier by its match weight (coarse x fine score,
-            :func:`~diffreg_ops.pnp_ransac`'s ``weights``), not 1.
+        fine_weighted: inference, wherever the fine level's PnP-RANSAC gives the pose (not
+            with ``verified_pose = "rigid"``): its refinement weighs each inlier by its
+            match weight (coarse x fine score, :func:`~diffreg_ops.pnp_ransac`'s
+            ``weights``), not 1.
         coarse_rank: inference, with ``coarse_pnp``: pixels; the patch pairs whose node
             the coarse PnP's pose projects within this distance of the patch's centre are
             matched first (:func:`~diffreg_ops.models.rank_by_pose`, the 2-D counterpart

@@ -31,6 +31,7 @@ from ..camera import backproject_pixels, project_points
 from ..csd import ControlSideScoreDistillation
 from ..dct import DeformableCorrespondenceTuning
 from ..losses import coarse_circle_loss, fine_circle_loss, offset_loss
+from ..metrics import registration_rmse
 from ..pnp import bpnp
 from ..ransac import pnp_ransac
 from ..render import render_depth
@@ -183,13 +184,12 @@ def _pose_loss(
     t_gt: torch.Tensor,
     ok: torch.Tensor,
 ) -> torch.Tensor:
-    """RMSE (metres) of the cloud ``points`` (B, N, 3) moved by ``(R, t)`` against
-    ``(R_gt, t_gt)`` (RR's test), averaged over the samples where ``ok`` and below
+    """:func:`~diffreg_ops.metrics.registration_rmse` (metres, RR's test) of the cloud
+    ``points`` (B, N, 3) under ``(R, t)``, averaged over the samples where ``ok`` and below
     ``_POSE_LOSS_CUTOFF``; 0 without any."""
-    diff = points @ (R - R_gt).transpose(1, 2) + (t - t_gt)[:, None]
-    rmse = (diff.square().sum(-1).mean(-1) + 1e-12).sqrt()
-    counted = ok & (rmse.detach() < _POSE_LOSS_CUTOFF)
-    return (rmse * counted).sum() / counted.sum().clamp_min(1)
+    rmse = registration_rmse(points, R, t, R_gt, t_gt)
+    counted = ok & (rmse.detach() < _POSE_LOSS_CUTOFF)  # (False where NaN)
+    return torch.where(counted, rmse, 0.0).sum() / counted.sum().clamp_min(1)
 
 
 class ReferenceModel(nn.Module):
