@@ -64,6 +64,29 @@ def test_knn_matches_brute_force() -> None:
     assert torch.equal(idx, ref)
 
 
+def test_knn_tree_and_distance_matrix_pick_the_same_neighbours() -> None:
+    # eager CPU input takes the k-d tree, a compiled or transformed caller the distance
+    # matrix: the nearest neighbours, nearest first, at a model's size, in both dtypes
+    g = torch.Generator().manual_seed(4)
+    for dtype in (torch.float32, torch.float64):
+        q = (torch.rand(2, 3000, 3, generator=g) * 4).to(dtype)
+        r = (torch.rand(2, 2000, 3, generator=g) * 4).to(dtype)
+        idx = knn(q, r, 16)
+        assert idx.shape == (2, 3000, 16) and idx.dtype == torch.int64
+        picked = torch.gather(r.double(), 1, idx.flatten(1)[..., None].expand(-1, -1, 3))
+        d = torch.linalg.vector_norm(q.double()[:, :, None] - picked.view(2, 3000, 16, 3), dim=-1)
+        brute = torch.cdist(q.double(), r.double()).sort(dim=-1).values[..., :16]
+        torch.testing.assert_close(d, brute, rtol=0, atol=1e-12)
+        matrix = torch.cdist(q, r).topk(16, dim=-1, largest=False).indices
+        assert (idx != matrix).double().mean() < 1e-3  # only near-ties may swap
+    # k = 1, an empty batch, and a non-finite point (the distance matrix's path)
+    assert knn(q[:, :5], r, 1).shape == (2, 5, 1)
+    assert knn(q[:0], r[:0], 3).shape == (0, 3000, 3)
+    bad = r.clone()
+    bad[0, 0, 0] = float("nan")
+    assert torch.equal(knn(q[:, :5], bad, 2)[1], knn(q[1:, :5], r[1:], 2)[0])
+
+
 def test_farthest_point_sampling_is_deterministic_and_distinct() -> None:
     pts = torch.rand(3, 100, 3, generator=torch.Generator().manual_seed(1))
     a, b = farthest_point_sampling(pts, 16), farthest_point_sampling(pts, 16)

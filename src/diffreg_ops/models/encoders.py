@@ -12,6 +12,7 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -31,6 +32,12 @@ __all__ = [
 
 def knn(query: torch.Tensor, ref: torch.Tensor, k: int) -> torch.Tensor:
     """Indices of the ``k`` nearest reference points of each query point.
+
+    Eager CPU input is searched with a k-d tree per sample (scipy's ``cKDTree``, exact
+    distances in float64, O(M k) memory); CUDA tensors, and input traced by
+    ``torch.compile`` or wrapped by a ``torch.func`` transform (or not finite), take the
+    distance matrix (``torch.cdist``, O(M N) memory), whose expansion of ``|q - r|^2``
+    can order near-tied neighbours differently.
 
     Args:
         query: :math:`(B, M, 3)` query points.
@@ -52,8 +59,33 @@ def knn(query: torch.Tensor, ref: torch.Tensor, k: int) -> torch.Tensor:
     check_shape(ref, "ref", ("B", "N", 3), dims)
     if not 1 <= k <= ref.shape[1]:
         raise ValueError(f"k: expected 1 <= k <= {ref.shape[1]}, got {k}")
-    d = torch.cdist(query, ref)
-    return d.topk(k, dim=-1, largest=False).indices
+    if _on_host(query) and _on_host(ref) and bool(query.isfinite().all() & ref.isfinite().all()):
+        return _knn_tree(query, ref, k)
+    return torch.cdist(query, ref).topk(k, dim=-1, largest=False).indices
+
+
+def _on_host(x: torch.Tensor) -> bool:
+    """A plain eager CPU tensor, whose values numpy can read: not traced by torch.compile,
+    not wrapped by a torch.func transform."""
+    return (
+        x.device.type == "cpu"
+        and not torch.compiler.is_compiling()
+        and not torch._C._functorch.is_functorch_wrapped_tensor(x)
+    )
+
+
+def _knn_tree(query: torch.Tensor, ref: torch.Tensor, k: int) -> torch.Tensor:
+    """:func:`knn` by a k-d tree per sample: O((M + N) log N) time and O(M k) memory, where
+    the distance matrix costs O(M N) of both (1 GiB of float32 at M = N = 16384)."""
+    from scipy.spatial import cKDTree
+
+    q = query.detach().double().numpy()
+    r = ref.detach().double().numpy()
+    workers = torch.get_num_threads()
+    idx = np.zeros((q.shape[0], q.shape[1], k), dtype=np.int64)
+    for i in range(q.shape[0]):
+        idx[i] = cKDTree(r[i]).query(q[i], k, workers=workers)[1].reshape(-1, k)
+    return torch.from_numpy(idx)
 
 
 def farthest_point_sampling(points: torch.Tensor, num: int) -> torch.Tensor:

@@ -24,6 +24,7 @@ from .._checks import check_shape
 from ..camera import project_points, transform_points
 from ..data.clouds import nearest_pixel_visibility
 from ._geometry import fine_grid, gather, ray_depth
+from .encoders import knn
 
 __all__ = [
     "Correspondences",
@@ -223,8 +224,9 @@ def patch_overlaps(
     cam = torch.stack((rays[0] * fine_depth, rays[1] * fine_depth, fine_depth), dim=-1)
     world = (cam - t[:, None]) @ R  # R^T (x - t), row vectors
     nodes = torch.gather(points, 1, groups[..., :1].expand(-1, -1, 3))  # nearest point of each node
-    node_of = torch.cdist(world, nodes).argmin(dim=-1)  # (B, P_f)
-    near = torch.cdist(world, points).amin(dim=-1) < radius
+    node_of = knn(world, nodes, 1)[..., 0]  # (B, P_f)
+    nearest = gather(points, knn(world, points, 1)[..., 0])
+    near = torch.linalg.vector_norm(world - nearest, dim=-1) < radius
     fine_valid = (fine_depth > 0).to(points.dtype)
     covered = fine_valid * near.to(points.dtype)
     o2 = torch.zeros(b, num_patches * nc, dtype=points.dtype, device=points.device)
