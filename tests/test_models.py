@@ -65,8 +65,8 @@ def test_knn_matches_brute_force() -> None:
 
 
 def test_knn_tree_and_distance_matrix_pick_the_same_neighbours() -> None:
-    # eager CPU input takes the k-d tree, a compiled or transformed caller the distance
-    # matrix: the nearest neighbours, nearest first, at a model's size, in both dtypes
+    # CPU input takes the k-d tree, CUDA and torch.func's transforms the distance matrix:
+    # the nearest neighbours, nearest first, at a model's size, in both dtypes
     g = torch.Generator().manual_seed(4)
     for dtype in (torch.float32, torch.float64):
         q = (torch.rand(2, 3000, 3, generator=g) * 4).to(dtype)
@@ -85,6 +85,10 @@ def test_knn_tree_and_distance_matrix_pick_the_same_neighbours() -> None:
     bad = r.clone()
     bad[0, 0, 0] = float("nan")
     assert torch.equal(knn(q[:, :5], bad, 2)[1], knn(q[1:, :5], r[1:], 2)[0])
+    # a compiled caller runs the tree eagerly: the same indices
+    torch._dynamo.reset()
+    compiled = torch.compile(lambda a, b: knn(a, b, 4) + 0, backend="eager")
+    assert torch.equal(compiled(q, r), knn(q, r, 4))
 
 
 def test_farthest_point_sampling_is_deterministic_and_distinct() -> None:

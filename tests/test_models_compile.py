@@ -16,12 +16,13 @@ import dataclasses
 import os
 from functools import lru_cache
 from typing import Any
+from unittest import mock
 
 import pytest
 import torch
 
 from diffreg_ops.data import SyntheticPairs
-from diffreg_ops.models import ReferenceModel, farthest_point_sampling
+from diffreg_ops.models import ReferenceModel, encoders, farthest_point_sampling
 from diffreg_ops.models._geometry import gather
 from diffreg_ops.models.train import PreparedPairs, load_pretrained
 
@@ -102,7 +103,14 @@ def _check_register(
 
 
 def _model_syncs(B: int) -> dict[str, Any]:
-    """Host reads of the shipped model's calls on ``B`` pairs: {call: Counter}."""
+    """Host reads of the shipped model's calls on ``B`` pairs: {call: Counter}, on the path
+    that CUDA tensors take: ``knn``'s k-d tree, which reads eager CPU input into numpy, is
+    turned off (on CPU a host read costs no device sync)."""
+    with mock.patch.object(encoders, "_knn_tree", lambda *args: None):
+        return _model_syncs_cuda_path(B)
+
+
+def _model_syncs_cuda_path(B: int) -> dict[str, Any]:
     model, args = _model()
     args = [a[:B] for a in args]
     gen = lambda: torch.Generator().manual_seed(0)

@@ -33,11 +33,11 @@ __all__ = [
 def knn(query: torch.Tensor, ref: torch.Tensor, k: int) -> torch.Tensor:
     """Indices of the ``k`` nearest reference points of each query point.
 
-    Eager CPU input is searched with a k-d tree per sample (scipy's ``cKDTree``, exact
-    distances in float64, O(M k) memory); CUDA tensors, and input traced by
-    ``torch.compile`` or wrapped by a ``torch.func`` transform (or not finite), take the
-    distance matrix (``torch.cdist``, O(M N) memory), whose expansion of ``|q - r|^2``
-    can order near-tied neighbours differently.
+    CPU input is searched with a k-d tree per sample (scipy's ``cKDTree``: exact
+    distances in float64, O(M k) memory; under ``torch.compile`` it runs eagerly, a graph
+    break). CUDA tensors, input wrapped by a ``torch.func`` transform and input that is
+    not finite take the distance matrix (``torch.cdist``: O(M N) memory; its expansion of
+    ``|q - r|^2`` can order near-tied neighbours differently).
 
     Args:
         query: :math:`(B, M, 3)` query points.
@@ -59,26 +59,23 @@ def knn(query: torch.Tensor, ref: torch.Tensor, k: int) -> torch.Tensor:
     check_shape(ref, "ref", ("B", "N", 3), dims)
     if not 1 <= k <= ref.shape[1]:
         raise ValueError(f"k: expected 1 <= k <= {ref.shape[1]}, got {k}")
-    if _on_host(query) and _on_host(ref) and bool(query.isfinite().all() & ref.isfinite().all()):
-        return _knn_tree(query, ref, k)
+    if query.device.type == "cpu":
+        idx = _knn_tree(query, ref, k)
+        if idx is not None:
+            return idx
     return torch.cdist(query, ref).topk(k, dim=-1, largest=False).indices
 
 
-def _on_host(x: torch.Tensor) -> bool:
-    """A plain eager CPU tensor, whose values numpy can read: not traced by torch.compile,
-    not wrapped by a torch.func transform."""
-    return (
-        x.device.type == "cpu"
-        and not torch.compiler.is_compiling()
-        and not torch._C._functorch.is_functorch_wrapped_tensor(x)
-    )
-
-
-def _knn_tree(query: torch.Tensor, ref: torch.Tensor, k: int) -> torch.Tensor:
+@torch.compiler.disable  # numpy reads the values: a compiled caller runs it eagerly
+def _knn_tree(query: torch.Tensor, ref: torch.Tensor, k: int) -> torch.Tensor | None:
     """:func:`knn` by a k-d tree per sample: O((M + N) log N) time and O(M k) memory, where
-    the distance matrix costs O(M N) of both (1 GiB of float32 at M = N = 16384)."""
+    the distance matrix costs O(M N) of both (1 GiB of float32 at M = N = 16384). None where
+    numpy cannot read the input (wrapped by a ``torch.func`` transform) or it is not finite."""
     from scipy.spatial import cKDTree
 
+    wrapped = torch._C._functorch.is_functorch_wrapped_tensor
+    if wrapped(query) or wrapped(ref) or not bool(query.isfinite().all() & ref.isfinite().all()):
+        return None
     q = query.detach().double().numpy()
     r = ref.detach().double().numpy()
     workers = torch.get_num_threads()
