@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import io
 import math
+import pickle
 
 import numpy as np
 import pytest
@@ -278,3 +279,14 @@ def test_registration_recall_difference_is_paired() -> None:
         a.registration_recall_difference(_registered_as([True] * 400, scenes=1))
     with pytest.raises(ValueError, match="confidence"):
         a.registration_recall_difference(b, confidence=0.0)
+
+
+def test_evaluator_survives_pickling() -> None:
+    # tools/ablation.py --cache keeps evaluators on disk and pairs them with later ones
+    a = _registered_as([True] * 300 + [False] * 100)
+    b = pickle.loads(pickle.dumps(a))
+    assert b.summary() == a.summary()
+    assert b.scenes() == a.scenes()
+    assert b.registration_recall_interval() == a.registration_recall_interval()
+    assert a.registration_recall_difference(b) == (0.0, 0.0, 0.0)
+    assert b.protocol == a.protocol and b.errors_over == a.errors_over

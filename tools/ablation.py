@@ -18,8 +18,36 @@ noise when that interval excludes 0::
 from __future__ import annotations
 
 import argparse
+import hashlib
+import pickle
+from pathlib import Path
 
+from diffreg_ops.metrics import RegistrationEvaluator
 from diffreg_ops.models import evaluate_config
+
+
+def _evaluate(
+    config: str, checkpoint: str, root: str, verify: bool, cache: Path | None
+) -> RegistrationEvaluator:
+    """``evaluate_config`` of one variant, read from / written to ``cache`` when given."""
+    file = None
+    if cache is not None:
+        key = "|".join([str(Path(p).resolve()) for p in (config, checkpoint, root)] + [str(verify)])
+        digest = hashlib.sha1(key.encode()).hexdigest()[:12]
+        file = cache / f"{Path(checkpoint).parent.name}-{digest}.pkl"
+        newest = max(Path(config).stat().st_mtime, Path(checkpoint).stat().st_mtime)
+        if file.exists() and file.stat().st_mtime > newest:
+            with open(file, "rb") as f:
+                ev: RegistrationEvaluator = pickle.load(f)
+            return ev
+    ev = evaluate_config(
+        config, checkpoint, progress=False, verify=None if verify else False, test_root=root
+    )
+    if file is not None:
+        file.parent.mkdir(parents=True, exist_ok=True)
+        with open(file, "wb") as f:
+            pickle.dump(ev, f)
+    return ev
 
 
 def main() -> None:
@@ -27,19 +55,14 @@ def main() -> None:
     ap.add_argument("variants", nargs="+", help="NAME=CONFIG:CHECKPOINT[@ROOT], the baseline first")
     ap.add_argument("--test-root", required=True, help="the held-out folder")
     ap.add_argument("--verify", action="store_true", help="keep the configs' 3-D verification")
+    ap.add_argument("--cache", type=Path, help="a folder that keeps each variant's evaluation")
     args = ap.parse_args()
     rows, base = [], None
     for spec in args.variants:
         name, _, paths = spec.partition("=")
         paths, _, root = paths.partition("@")
         config, _, checkpoint = paths.partition(":")
-        ev = evaluate_config(
-            config,
-            checkpoint,
-            progress=False,
-            verify=None if args.verify else False,
-            test_root=root or args.test_root,
-        )
+        ev = _evaluate(config, checkpoint, root or args.test_root, args.verify, args.cache)
         s = ev.summary()
         lo, hi = ev.registration_recall_interval()
         if base is None:
