@@ -18,6 +18,10 @@ of standard deviation ``--depth-error``; per pixel about 0.8 of it), times a glo
 ``--depth-scale``, zeros kept. It measures how good a depth estimate (a monocular
 network's, for an RGB-only model) must be for the RGB-D pipeline to register. The metrics
 still use the true depth.
+
+Every row after the first also prints its RR's 95 % bootstrap interval over pairs and its
+RR minus the first row's with a *paired* bootstrap interval (the same pairs drawn for
+both): put the baseline setting first.
 """
 
 from __future__ import annotations
@@ -89,6 +93,7 @@ def main() -> None:
         ap.error("--depth-error / --depth-scale need an RGB-D checkpoint")
     print(f"{len(data)} pairs of {data_cfg.test_root}; checkpoint {args.checkpoint}")
     print(f"{'setting':48s} {'PIR':>6s} {'IR':>6s} {'FMR':>6s} {'RR':>6s} {'RRE':>6s} {'RTE':>6s}")
+    first = None
     for row in args.set or [""]:
         cfg = dataclasses.replace(base.config, **_overrides(row, base.config))
         model = ReferenceModel(cfg)
@@ -96,12 +101,20 @@ def main() -> None:
         if degraded:
             _with_depth_error(model, args.depth_error, args.depth_scale)
         t0 = time.perf_counter()
-        s = evaluate(model, data, batch_size=train_cfg.eval_batch_size, progress=False).summary()
+        ev = evaluate(model, data, batch_size=train_cfg.eval_batch_size, progress=False)
+        s = ev.summary()
+        lo, hi = ev.registration_recall_interval()
+        paired = ""
+        if first is None:
+            first = ev
+        else:
+            d, dlo, dhi = ev.registration_recall_difference(first)
+            paired = f" {100 * d:+.1f} [{100 * dlo:+.1f}, {100 * dhi:+.1f}]"
         print(
             f"{row or 'checkpoint settings':48s} {100 * s.patch_inlier_ratio:6.1f} "
             f"{100 * s.inlier_ratio:6.1f} {100 * s.feature_matching_recall:6.1f} "
             f"{100 * s.registration_recall:6.1f} {s.rre:6.2f} {s.rte:6.3f}"
-            f"  ({time.perf_counter() - t0:.0f} s)",
+            f"  [{100 * lo:.1f}-{100 * hi:.1f}]{paired} ({time.perf_counter() - t0:.0f} s)",
             flush=True,
         )
 
