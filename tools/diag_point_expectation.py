@@ -15,14 +15,18 @@ result is paired against a cached evaluation of the same checkpoint on the same 
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import pickle
 from typing import Any
 
 import torch
-import torch.nn.functional as F
 
-from diffreg_ops.models import ReferenceModel, evaluate, load_checkpoint, load_config
+from diffreg_ops.models import (
+    ReferenceModel,
+    evaluate,
+    load_checkpoint,
+    load_config,
+    set_features,
+)
 from diffreg_ops.models._geometry import gather
 from diffreg_ops.models.train import make_dataset
 
@@ -37,22 +41,16 @@ def expected_points(
     tau: float,
 ) -> torch.Tensor:
     """(B, M, 3) the expectation of each match's point over its patch pair's group."""
-    b, kp, g = point_sets.shape
-    per = corr.point_idx.shape[1] // kp
-    f2, f3 = gather(e.fine_2d, pixel_sets), gather(e.fine_3d, point_sets)
-    if model.config.centre_features:
-        f2, f3 = f2 - f2.mean(2, keepdim=True), f3 - f3.mean(2, keepdim=True)
-    f2, f3 = F.normalize(f2, dim=-1), F.normalize(f3, dim=-1)
-    pair = torch.arange(kp, device=points.device).repeat_interleave(per)[None].expand(b, -1)
-    sets = torch.gather(pixel_sets, 1, pair[..., None].expand(-1, -1, pixel_sets.shape[-1]))
-    pos = (sets == corr.pixel_idx[..., None]).to(torch.int64).argmax(-1)  # (B, M)
-    c = f2.shape[-1]
-    f2m = torch.gather(f2, 1, pair[..., None, None].expand(-1, -1, f2.shape[2], c))
-    f2m = torch.gather(f2m, 2, pos[..., None, None].expand(-1, -1, 1, c))[:, :, 0]
-    f3m = torch.gather(f3, 1, pair[..., None, None].expand(-1, -1, g, c))
+    g, s = point_sets.shape[-1], pixel_sets.shape[-1]
+    centre = model.config.centre_features
+    f2 = set_features(e.fine_2d, pixel_sets, centre).flatten(1, 2)  # (B, Kp S, C)
+    f3 = set_features(e.fine_3d, point_sets, centre)  # (B, Kp, G, C)
+    pair = corr.patch_pair  # (B, M)
+    pos = (gather(pixel_sets, pair) == corr.pixel_idx[..., None]).to(torch.int64).argmax(-1)
+    f2m = gather(f2, pair * s + pos)  # (B, M, C) the matched pixel's feature
+    f3m = gather(f3.flatten(2), pair).unflatten(-1, (g, -1))  # (B, M, G, C)
     p = ((f3m * f2m[:, :, None]).sum(-1) / tau).softmax(-1)
-    xg = gather(points, torch.gather(point_sets, 1, pair[..., None].expand(-1, -1, g)))
-    return (p[..., None] * xg).sum(2)
+    return (p[..., None] * gather(points, gather(point_sets, pair))).sum(2)
 
 
 def main() -> None:
@@ -68,10 +66,7 @@ def main() -> None:
     data_cfg.test_root = args.root
     data = make_dataset(data_cfg, "test")
     base, _ = load_checkpoint(args.checkpoint)
-    cfg = dataclasses.replace(
-        base.config.with_inference_settings(model_cfg), coarse_verify=0.0, fine_verify=()
-    )
-    model = ReferenceModel(cfg)
+    model = ReferenceModel(base.config.with_inference_settings(model_cfg))
     model.load_state_dict(base.state_dict())
     model.eval()
     correspondences, offsets, sets = model._correspondences, model._offsets, {}
@@ -87,7 +82,7 @@ def main() -> None:
         return y.to(x.dtype), off
 
     model._correspondences, model._offsets = stash, expectation  # type: ignore[method-assign]
-    ev = evaluate(model, data, batch_size=train_cfg.eval_batch_size, progress=False)
+    ev = evaluate(model, data, batch_size=train_cfg.eval_batch_size, verify=False, progress=False)
     with open(args.baseline, "rb") as f:
         first = pickle.load(f)
     s, s0 = ev.summary(), first.summary()
