@@ -432,3 +432,37 @@ def test_encode_returns_the_documented_shapes(image_input: str) -> None:
         assert e.centres is not None and e.centres.shape == (2, p, 3)
     reg = model.register(b.image, b.points, b.K, b.depth)
     assert torch.equal(reg.groups, e.groups)  # the nodes the patch pairs index
+
+
+def test_neighbour_dct_head_trains_moves_points_among_neighbours_and_round_trips(
+    tmp_path: Path,
+) -> None:
+    torch.manual_seed(0)
+    model = ReferenceModel(ModelConfig(dct_head="neighbours", dct_neighbours=5, **TINY))
+    assert isinstance(model.dct, dro.NeighbourCorrespondenceTuning)
+    b = _batch()
+    out = model(
+        b.image, b.points, b.K, b.depth, b.R, b.t, generator=torch.Generator().manual_seed(0)
+    )
+    assert torch.isfinite(out.loss) and float(out.offset.detach()) > 0
+    out.loss.backward()
+    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in model.dct.parameters())
+    model.eval()
+    g = torch.Generator().manual_seed(0)
+    reg = model.register(b.image, b.points, b.K, generator=g)
+    raw = model.register(b.image, b.points, b.K, use_dct=False, generator=g)
+    assert torch.equal(reg.pixels, raw.pixels)  # the same matches; only the points move
+    moved = reg.points_3d - raw.points_3d
+    assert moved.abs().sum() > 0
+    # each moved point lies within its 5 nearest cloud points' reach
+    for i in range(2):
+        d = torch.cdist(raw.points_3d[i], b.points[i])
+        reach = d.topk(5, largest=False).values[:, -1]
+        assert (moved[i].norm(dim=-1) <= reach + 1e-5).all()
+    path = save_checkpoint(tmp_path / "m.pt", model)
+    back, _ = load_checkpoint(path)
+    assert back.config.dct_head == "neighbours" and back.config.dct_neighbours == 5
+    again = back.eval().register(b.image, b.points, b.K, generator=torch.Generator().manual_seed(0))
+    torch.testing.assert_close(again.points_3d, reg.points_3d)
+    with pytest.raises(ValueError, match="dct_head"):
+        ModelConfig(dct_head="equivariant")

@@ -23,7 +23,12 @@ from .csd import (
     inject_gradient,
 )
 from .csd_prior import DiffusersControlNetPrior
-from .dct import DeformableCorrespondenceTuning, deformable_correspondence_tuning
+from .dct import (
+    DeformableCorrespondenceTuning,
+    NeighbourCorrespondenceTuning,
+    deformable_correspondence_tuning,
+    neighbour_correspondence_tuning,
+)
 from .densify import DepthDensifier, densify_depth, structuring_element
 from .densify_multiscale import MultiscaleDepthDensifier, densify_depth_multiscale
 from .losses import (
@@ -57,6 +62,7 @@ __all__ = [
     "DiffusersControlNetPrior",
     "FineCircleLoss",
     "MultiscaleDepthDensifier",
+    "NeighbourCorrespondenceTuning",
     "OffsetLoss",
     "PnPSolution",
     "RansacSolution",
@@ -81,6 +87,7 @@ __all__ = [
     "matrix_to_pose",
     "metrics",
     "models",
+    "neighbour_correspondence_tuning",
     "offset_loss",
     "pixel_rays",
     "pnp_ransac",

@@ -16,6 +16,10 @@ image's back-projected points, which needs depth; we use the matched 3-D points)
 layer is initialised to zero, so the initial offsets are exactly zero and training starts
 from the unrefined matches.
 
+:func:`neighbour_correspondence_tuning` is the equivariant head: the offset is a learnt
+convex combination of the point's neighbours' relative positions, weighed by features and
+distances only, so it turns with the cloud and can point the way the MLP cannot know.
+
 :func:`offset_loss` supervises the offsets: the distance of each moved point from its
 pixel's ground-truth back-projection, plus a penalty on the offset's length.
 """
@@ -40,8 +44,10 @@ from .camera import backproject_pixels, pixel_rays, transform_points
 
 __all__ = [
     "DeformableCorrespondenceTuning",
+    "NeighbourCorrespondenceTuning",
     "OffsetLoss",
     "deformable_correspondence_tuning",
+    "neighbour_correspondence_tuning",
     "offset_loss",
 ]
 
@@ -205,6 +211,161 @@ class DeformableCorrespondenceTuning(nn.Module):
             self.out.weight,
             self.out.bias,
             scale_by_extent=self.scale_by_extent,
+            valid=valid,
+        )
+
+
+def neighbour_correspondence_tuning(
+    feats_2d: torch.Tensor,
+    neighbour_feats: torch.Tensor,
+    points_3d: torch.Tensor,
+    neighbour_points: torch.Tensor,
+    weight_1: torch.Tensor,
+    bias_1: torch.Tensor,
+    weight_2: torch.Tensor,
+    *,
+    radius: float = 0.1,
+    valid: torch.Tensor | None = None,
+) -> torch.Tensor:
+    r"""Offsets of matched points as a learnt convex combination of their neighbours.
+
+    For a match (pixel feature :math:`F_y`, point :math:`x`) and the point's :math:`k`
+    cloud neighbours :math:`x_j` with features :math:`F_j` (:math:`x` itself may be one
+    of them),
+
+    .. math::
+
+        \delta x = \sum_j a_j (x_j - x), \qquad a = \operatorname{softmax}_j\, w_2^\top
+        \operatorname{relu}\big(W_1 [F_y;\ F_j;\ F_y \odot F_j;\ \|x_j - x\| / r] + b_1\big).
+
+    The weights see only features and distances, so the offset turns with the cloud: for
+    any rigid motion :math:`(R, t)` of the points, :math:`\delta x \mapsto R\, \delta x`
+    (the MLP of :func:`deformable_correspondence_tuning` sees the point's coordinates,
+    not the pose that relates them to the pixel, so it cannot know which way to move).
+    The moved point :math:`x + \delta x` lies in the convex hull of the neighbours.
+
+    Args:
+        feats_2d: :math:`(B, M, C)` features of the matched pixels.
+        neighbour_feats: :math:`(B, M, k, C)` features of each matched point's neighbours.
+        points_3d: :math:`(B, M, 3)` matched points.
+        neighbour_points: :math:`(B, M, k, 3)` their neighbours.
+        weight_1: :math:`(H, 3 C + 1)` first-layer weight.
+        bias_1: :math:`(H,)` first-layer bias.
+        weight_2: :math:`(1, H)` last-layer weight (a bias would cancel in the softmax).
+        radius: :math:`r`, the unit of the neighbour distances (metres).
+        valid: optional bool :math:`(B, M)`: real (not padded) matches; the others get
+            zero offsets.
+
+    Returns:
+        :math:`(B, M, 3)` offsets :math:`\delta x` (in the points' frame and dtype, under
+        autocast too: only the MLP runs in its precision).
+
+    Raises:
+        ShapeError: shapes that do not agree.
+        ValueError: non-float inputs, dtype/device mismatch, a non-bool ``valid`` or a
+            ``radius`` that is not > 0.
+
+    Example:
+        >>> B, M, k, C, H = 2, 10, 8, 4, 16
+        >>> x = torch.randn(B, M, 3)
+        >>> nbrs = x[:, :, None] + 0.05 * torch.randn(B, M, k, 3)
+        >>> w1, b1, w2 = torch.randn(H, 3 * C + 1), torch.zeros(H), torch.randn(1, H)
+        >>> out = neighbour_correspondence_tuning(torch.randn(B, M, C),
+        ...     torch.randn(B, M, k, C), x, nbrs, w1, b1, w2)
+        >>> out.shape
+        torch.Size([2, 10, 3])
+    """
+    dims: dict[str, int] = {}
+    check_shape(feats_2d, "feats_2d", ("B", "M", "C"), dims)
+    check_shape(neighbour_feats, "neighbour_feats", ("B", "M", "k", "C"), dims)
+    check_shape(points_3d, "points_3d", ("B", "M", 3), dims)
+    check_shape(neighbour_points, "neighbour_points", ("B", "M", "k", 3), dims)
+    check_float(points_3d, "points_3d")
+    for x, n in (
+        (feats_2d, "feats_2d"),
+        (neighbour_feats, "neighbour_feats"),
+        (neighbour_points, "neighbour_points"),
+        (weight_1, "weight_1"),
+        (bias_1, "bias_1"),
+        (weight_2, "weight_2"),
+    ):
+        check_like(x, n, points_3d, "points_3d")
+    dims["IN"] = 3 * dims["C"] + 1
+    check_shape(weight_1, "weight_1", ("H", "IN"), dims)
+    check_shape(bias_1, "bias_1", ("H",), dims)
+    check_shape(weight_2, "weight_2", (1, "H"), dims)
+    if not radius > 0:
+        raise ValueError(f"radius: must be > 0, got {radius}")
+    if valid is not None:
+        check_bool_mask(valid, "valid", ("B", "M"), dims)
+    rel = neighbour_points - points_3d[:, :, None]  # (B, M, k, 3)
+    f2 = feats_2d[:, :, None].expand_as(neighbour_feats)
+    dist = torch.linalg.vector_norm(rel, dim=-1, keepdim=True) / radius
+    inputs = torch.cat([f2, neighbour_feats, f2 * neighbour_feats, dist], -1)
+    logits = F.linear(F.relu(F.linear(inputs, weight_1, bias_1)), weight_2)[..., 0]
+    # the weights in the points' dtype: under autocast the MLP may run in half precision,
+    # the combination of the relative positions does not
+    offsets = (logits.softmax(-1).to(rel.dtype)[..., None] * rel).sum(-2)
+    if valid is not None:
+        offsets = torch.where(valid[..., None], offsets, torch.zeros_like(offsets))
+    return offsets
+
+
+class NeighbourCorrespondenceTuning(nn.Module):
+    """DCT with the equivariant head: :func:`neighbour_correspondence_tuning` on kNN sets.
+
+    Holds the two layers (the last one without bias: it would cancel in the softmax) and
+    calls :func:`neighbour_correspondence_tuning`. Finding the neighbours is the caller's:
+    the reference model takes each matched point's ``k`` nearest cloud points, the point
+    itself among them, and L2-normalised fine features.
+
+    Args:
+        feat_dim: :math:`C`, the pixel- and point-feature size (one size for both).
+        hidden_dim: :math:`H`, the hidden size.
+        radius: the unit of the neighbour distances (metres).
+
+    Raises:
+        ValueError: a non-positive size or ``radius``.
+
+    Example:
+        >>> nct = NeighbourCorrespondenceTuning(8)
+        >>> B, M, k = 2, 10, 4
+        >>> x = torch.randn(B, M, 3)
+        >>> out = nct(torch.randn(B, M, 8), torch.randn(B, M, k, 8), x,
+        ...     x[:, :, None] + 0.05 * torch.randn(B, M, k, 3))
+        >>> out.shape
+        torch.Size([2, 10, 3])
+    """
+
+    def __init__(self, feat_dim: int, hidden_dim: int = 64, *, radius: float = 0.1) -> None:
+        super().__init__()
+        for v, n in ((feat_dim, "feat_dim"), (hidden_dim, "hidden_dim")):
+            if v <= 0:
+                raise ValueError(f"{n}: must be > 0, got {v}")
+        if not radius > 0:
+            raise ValueError(f"radius: must be > 0, got {radius}")
+        self.feat_dim, self.radius = feat_dim, radius
+        self.hidden = nn.Linear(3 * feat_dim + 1, hidden_dim)
+        self.out = nn.Linear(hidden_dim, 1, bias=False)
+
+    def forward(
+        self,
+        feats_2d: torch.Tensor,
+        neighbour_feats: torch.Tensor,
+        points_3d: torch.Tensor,
+        neighbour_points: torch.Tensor,
+        valid: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """Offsets :math:`(B, M, 3)`; see :func:`neighbour_correspondence_tuning`."""
+        return neighbour_correspondence_tuning(
+            feats_2d,
+            neighbour_feats,
+            points_3d,
+            neighbour_points,
+            self.hidden.weight,
+            self.hidden.bias,
+            self.out.weight,
+            radius=self.radius,
             valid=valid,
         )
 

@@ -72,6 +72,7 @@ CSDPrior = Literal["learned", "standin"]
 GeometricEmbedding = Literal["distance", "offset"]
 VerifiedPose = Literal["bpnp", "rigid"]
 CoarseSeed = Literal["refine", "hypothesis"]
+DCTHead = Literal["mlp", "neighbours"]
 
 
 @dataclass
@@ -110,6 +111,13 @@ class ModelConfig:
             1: the patch alone; :func:`~diffreg_ops.models.patch_pixels`). Training and
             inference.
         dct_hidden: hidden width of the DCT MLP.
+        dct_head: ``"mlp"``: :class:`~diffreg_ops.DeformableCorrespondenceTuning` (the
+            paper's MLP on the features, the point and the pixel's ray); ``"neighbours"``:
+            :class:`~diffreg_ops.NeighbourCorrespondenceTuning` (the equivariant head: a
+            learnt convex combination of the matched point's ``dct_neighbours`` nearest
+            cloud points).
+        dct_neighbours: ``"neighbours"`` only: the nearest cloud points that a matched
+            point may move among (itself one of them).
         use_dct: apply the DCT offsets: in training (offset loss, the CSD pose path) and
             at inference (:meth:`ReferenceModel.register` can override it there).
         coarse_prior_sigma: inference: ``sigma`` of the pose prior on the coarse scores
@@ -223,6 +231,8 @@ class ModelConfig:
     fine_window: int = 1
     fine_geometry: bool = False
     dct_hidden: int = 64
+    dct_head: str = "mlp"
+    dct_neighbours: int = 16
     use_dct: bool = True
     coarse_prior_sigma: float = 0.0
     coarse_verify: float = 0.0
@@ -267,6 +277,9 @@ class ModelConfig:
         check_choice(self.csd_prior, "csd_prior", CSDPrior)
         check_choice(self.verified_pose, "verified_pose", VerifiedPose)
         check_choice(self.coarse_seed, "coarse_seed", CoarseSeed)
+        check_choice(self.dct_head, "dct_head", DCTHead)
+        if self.dct_neighbours < 1:
+            raise ValueError(f"dct_neighbours: expected >= 1, got {self.dct_neighbours!r}")
         if not self.coarse_prior_sigma >= 0:
             raise ValueError(f"coarse_prior_sigma: expected >= 0, got {self.coarse_prior_sigma!r}")
         if not self.coarse_verify >= 0:

@@ -29,7 +29,7 @@ from torch import nn
 from .._checks import check_shape
 from ..camera import backproject_pixels, project_points
 from ..csd import ControlSideScoreDistillation
-from ..dct import DeformableCorrespondenceTuning
+from ..dct import DeformableCorrespondenceTuning, NeighbourCorrespondenceTuning
 from ..losses import coarse_circle_loss, fine_circle_loss, offset_loss
 from ..metrics import registration_rmse
 from ..pnp import bpnp
@@ -39,7 +39,7 @@ from ._geometry import fine_grid, gather, image_rays, ray_depth
 from .attention import CoarseAttention
 from .coarse_pose import coarse_pnp, rank_by_pose
 from .config import ModelConfig
-from .encoders import ImageEncoder, PointEncoder
+from .encoders import ImageEncoder, PointEncoder, knn
 from .geometric import PixelGeometry, lift_patches, lift_pixels
 from .learned_prior import load_trained_prior
 from .matching import (
@@ -248,7 +248,13 @@ class ReferenceModel(nn.Module):
             geometric=rgbd,
             offsets=cfg.geometric_embedding == "offset",
         )
-        self.dct = DeformableCorrespondenceTuning(cfg.fine_dim, cfg.fine_dim, cfg.dct_hidden)
+        self.dct: DeformableCorrespondenceTuning | NeighbourCorrespondenceTuning
+        if cfg.dct_head == "neighbours":
+            self.dct = NeighbourCorrespondenceTuning(
+                cfg.fine_dim, cfg.dct_hidden, radius=cfg.radius
+            )
+        else:
+            self.dct = DeformableCorrespondenceTuning(cfg.fine_dim, cfg.fine_dim, cfg.dct_hidden)
         self.pixel_geometry = (
             PixelGeometry(cfg.fine_dim, cfg.radius, gain=10.0) if cfg.fine_geometry else None
         )
@@ -387,8 +393,14 @@ class ReferenceModel(nn.Module):
         valid: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         x = gather(points, corr.point_idx)
-        f3 = gather(e.fine_3d, corr.point_idx)
         f2 = gather(e.fine_2d, corr.pixel_idx)
+        if isinstance(self.dct, NeighbourCorrespondenceTuning):
+            # each matched point moves among its nearest cloud points (itself the first)
+            nbrs = knn(x, points, min(self.config.dct_neighbours, points.shape[1]))
+            f3n = F.normalize(gather(e.fine_3d, nbrs), dim=-1)
+            off = self.dct(F.normalize(f2, dim=-1), f3n, x, gather(points, nbrs), valid=valid)
+            return x, off
+        f3 = gather(e.fine_3d, corr.point_idx)
         return x, self.dct(f3, f2, x, corr.pixels, K, valid=valid)
 
     # -- training -----------------------------------------------------------------------
