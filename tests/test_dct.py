@@ -313,3 +313,19 @@ def test_neighbour_device(device: torch.device) -> None:
     ref = nct(*args)
     out = nct.to(device)(*(t.to(device) for t in args))
     torch.testing.assert_close(out.cpu(), ref)
+
+
+@pytest.mark.parametrize("backend", ["aot_eager", "inductor"])
+def test_neighbour_compiles_in_one_graph_and_equals_eager(backend: str) -> None:
+    torch._dynamo.reset()
+    f2, fn, x, nbrs = _neighbour_inputs()
+    nct = dro.NeighbourCorrespondenceTuning(4, hidden_dim=8).double()
+    x = x.clone().requires_grad_()
+
+    def run(m: torch.nn.Module, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        out = m(f2, fn, x, nbrs)
+        return out, torch.autograd.grad(out.square().sum(), x)[0]
+
+    compiled = torch.compile(nct, backend=backend, fullgraph=True)
+    for c, e in zip(run(compiled, x), run(nct, x), strict=True):
+        torch.testing.assert_close(c, e, rtol=1e-10, atol=1e-12)
