@@ -1,0 +1,121 @@
+"""Do the fine features tell a matched point's neighbours apart? The equivariant DCT head fit
+offline on them.
+
+Runs a checkpoint's learnt path (no verification) on validation pairs and keeps, for each
+predicted fine match whose pixel has depth, the pixel's fine feature, the features and
+relative positions of the matched point's ``--k`` nearest cloud points and the offset to
+its pixel lifted with the ground-truth depth under the true pose. A fresh
+:class:`~diffreg_ops.NeighbourCorrespondenceTuning` is then fit to these offsets on the
+first pairs with the features frozen (the offset loss, ``--mu`` on the offset's length;
+Adam, minibatches of 2048 matches) and tested on the rest: the share of matches within
+5 cm of their target before and after, beside what the best of the ``k`` points would
+give, and the share that the head brings closer::
+
+    python tools/diag_dct_head_fit.py training/res240_8192/config.toml \\
+        training/res240_8192/last.pt --root data/synthetic/val200_240 --mu 0.5
+"""
+
+from __future__ import annotations
+
+import argparse
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from diag_dct_oracle import lifted_targets
+
+from diffreg_ops import NeighbourCorrespondenceTuning
+from diffreg_ops.models import ReferenceModel, evaluate, knn, load_checkpoint, load_config
+from diffreg_ops.models._geometry import gather
+from diffreg_ops.models.train import make_dataset
+
+
+def collect(args: argparse.Namespace) -> list[tuple[torch.Tensor, ...]]:
+    """Per pair: (f2 (M, C), neighbour features (M, k, C), x_j - x (M, k, 3), target - x)."""
+    model_cfg, data_cfg, train_cfg = load_config(args.config)
+    data_cfg.test_root = args.root
+    data = make_dataset(data_cfg, "test")
+    base, _ = load_checkpoint(args.checkpoint)
+    model = ReferenceModel(base.config.with_inference_settings(model_cfg))
+    model.load_state_dict(base.state_dict())
+    model.eval()
+    seen: dict[str, Any] = {}
+    rows: list[tuple[torch.Tensor, ...]] = []
+    batch, offsets = data.batch, model._offsets
+
+    def batch_hook(indices: list[int]) -> Any:
+        seen["b"] = batch(indices)
+        return seen["b"]
+
+    def keep(e, corr, points, K, valid=None):  # type: ignore[no-untyped-def]
+        x, off = offsets(e, corr, points, K, valid)
+        target, ok = lifted_targets(seen["b"], corr.pixels)
+        nbrs = knn(x, points, args.k)
+        f2 = F.normalize(gather(e.fine_2d, corr.pixel_idx), dim=-1)
+        fn = F.normalize(gather(e.fine_3d, nbrs), dim=-1)
+        rel = gather(points, nbrs) - x[:, :, None]
+        for i in range(x.shape[0]):
+            rows.append((f2[i][ok[i]], fn[i][ok[i]], rel[i][ok[i]], (target - x)[i][ok[i]]))
+        return x, off
+
+    data.batch = batch_hook  # type: ignore[method-assign]
+    model._offsets = keep  # type: ignore[method-assign]
+    evaluate(model, data, batch_size=train_cfg.eval_batch_size, verify=False, progress=False)
+    return rows
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("config")
+    ap.add_argument("checkpoint")
+    ap.add_argument("--root", required=True, help="validation folder")
+    ap.add_argument("--k", type=int, default=16)
+    ap.add_argument("--mu", type=float, default=0.5, help="the offset loss's length weight")
+    ap.add_argument("--fit-pairs", type=int, default=150, help="pairs to fit on; the rest test")
+    ap.add_argument("--steps", type=int, default=4000)
+    ap.add_argument("--hidden", type=int, default=64)
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+    torch.manual_seed(0)
+    rows = collect(args)
+    fit, test = (
+        [torch.cat([r[i] for r in part]) for i in range(4)]
+        for part in (rows[: args.fit_pairs], rows[args.fit_pairs :])
+    )
+    head = NeighbourCorrespondenceTuning(fit[0].shape[-1], args.hidden)
+    opt = torch.optim.Adam(head.parameters(), lr=1e-3)
+
+    def offsets(f2: torch.Tensor, fn: torch.Tensor, rel: torch.Tensor) -> torch.Tensor:
+        zero = rel.new_zeros(rel.shape[0], 1, 3)  # the matched point at the origin
+        return head(f2[:, None], fn[:, None], zero, rel[:, None])[:, 0]
+
+    def report(step: int) -> None:
+        with torch.no_grad():
+            target, off = test[3], offsets(*test[:3])
+            before, after = target.norm(dim=-1), (target - off).norm(dim=-1)
+            best = (test[2] - target[:, None]).norm(dim=-1).amin(-1)
+        print(
+            f"step {step}: within 5 cm {100 * (before < 0.05).float().mean():.1f} ->"
+            f" {100 * (after < 0.05).float().mean():.1f} % (best of {args.k}:"
+            f" {100 * (best < 0.05).float().mean():.1f} %); closer"
+            f" {100 * (after < before).float().mean():.1f} %; median move"
+            f" {1000 * off.norm(dim=-1).median():.1f} mm",
+            flush=True,
+        )
+
+    print(f"{fit[0].shape[0]} matches to fit on, {test[0].shape[0]} to test")
+    report(0)
+    for step in range(1, args.steps + 1):
+        idx = torch.randint(0, fit[0].shape[0], (2048,))
+        f2, fn, rel, target = (a[idx] for a in fit)
+        off = offsets(f2, fn, rel)
+        loss = ((target - off).norm(dim=-1) + args.mu * off.norm(dim=-1)).mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        if step % 1000 == 0:
+            report(step)
+
+
+if __name__ == "__main__":
+    main()
