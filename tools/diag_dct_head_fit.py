@@ -9,7 +9,10 @@ its pixel lifted with the ground-truth depth under the true pose. A fresh
 first pairs with the features frozen (the offset loss, ``--mu`` on the offset's length;
 Adam, minibatches of 2048 matches) and tested on the rest: the share of matches within
 5 cm of their target before and after, beside what the best of the ``k`` points would
-give, and the share that the head brings closer::
+give, and the share that the head brings closer. First it prints how alike the features
+of a point and of its neighbours are, and where the neighbour nearest the target ranks
+among the ``k`` by the pixel's similarity (raw, and centred on the neighbourhood's mean
+point feature; 0 is the most similar, chance is ``(k - 1) / 2``)::
 
     python tools/diag_dct_head_fit.py training/res240_8192/config.toml \\
         training/res240_8192/last.pt --root data/synthetic/val200_240 --mu 0.5
@@ -64,6 +67,26 @@ def collect(args: argparse.Namespace) -> list[tuple[torch.Tensor, ...]]:
     return rows
 
 
+def feature_stats(fit: list[torch.Tensor]) -> None:
+    """Print how alike neighbouring points' features are and how the right one ranks."""
+    f2, fn, rel, target = fit
+    cos = (fn[:, :1] * fn).sum(-1).median(0).values[1:]
+    dist = rel.norm(dim=-1).median(0).values[1:]
+    print(
+        f"cos(point, its j-th neighbour), j = 1..{cos.shape[0]}: {cos.min():.3f}-{cos.max():.3f}"
+        f" (the neighbours a median {1000 * dist[0]:.0f}-{1000 * dist[-1]:.0f} mm away)"
+    )
+    best = (rel - target[:, None]).norm(dim=-1).argmin(-1, keepdim=True)
+    mean = fn.mean(1, keepdim=True)
+    for name, a, b in (
+        ("raw", f2, fn),
+        ("centred", F.normalize(f2 - mean[:, 0], dim=-1), F.normalize(fn - mean, dim=-1)),
+    ):
+        sim = (a[:, None] * b).sum(-1)
+        rank = (sim > sim.gather(1, best)).sum(-1).float().mean()
+        print(f"the best neighbour's rank by the pixel's {name} similarity: {rank:.2f}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("config")
@@ -104,6 +127,7 @@ def main() -> None:
         )
 
     print(f"{fit[0].shape[0]} matches to fit on, {test[0].shape[0]} to test")
+    feature_stats(fit)
     report(0)
     for step in range(1, args.steps + 1):
         idx = torch.randint(0, fit[0].shape[0], (2048,))
