@@ -33,8 +33,11 @@ from diffreg_ops.models._geometry import gather
 from diffreg_ops.models.train import make_dataset
 
 
-def collect(args: argparse.Namespace) -> list[tuple[torch.Tensor, ...]]:
-    """Per pair: (f2 (M, C), neighbour features (M, k, C), x_j - x (M, k, 3), target - x)."""
+def collect(
+    args: argparse.Namespace,
+) -> tuple[list[tuple[torch.Tensor, ...]], list[torch.Tensor]]:
+    """Per pair: (f2 (M, C), neighbour features (M, k, C), x_j - x (M, k, 3), target - x);
+    per batch: the median cosine of fine pixel features 2, 4 and 8 px apart (3,)."""
     model_cfg, data_cfg, train_cfg = load_config(args.config)
     data_cfg.test_root = args.root
     data = make_dataset(data_cfg, "test")
@@ -44,6 +47,7 @@ def collect(args: argparse.Namespace) -> list[tuple[torch.Tensor, ...]]:
     model.eval()
     seen: dict[str, Any] = {}
     rows: list[tuple[torch.Tensor, ...]] = []
+    smooth: list[torch.Tensor] = []
     batch, offsets = data.batch, model._offsets
 
     def batch_hook(indices: list[int]) -> Any:
@@ -57,6 +61,11 @@ def collect(args: argparse.Namespace) -> list[tuple[torch.Tensor, ...]]:
         f2 = F.normalize(gather(e.fine_2d, corr.pixel_idx), dim=-1)
         fn = F.normalize(gather(e.fine_3d, nbrs), dim=-1)
         rel = gather(points, nbrs) - x[:, :, None]
+        hf, wf = e.fine_shape
+        grid = F.normalize(e.fine_2d, dim=-1).reshape(x.shape[0], hf, wf, -1)
+        smooth.append(
+            torch.stack([(grid[:, s:] * grid[:, :-s]).sum(-1).median() for s in (1, 2, 4)])
+        )
         for i in range(x.shape[0]):
             rows.append((f2[i][ok[i]], fn[i][ok[i]], rel[i][ok[i]], (target - x)[i][ok[i]]))
         return x, off
@@ -64,7 +73,7 @@ def collect(args: argparse.Namespace) -> list[tuple[torch.Tensor, ...]]:
     data.batch = batch_hook  # type: ignore[method-assign]
     model._offsets = keep  # type: ignore[method-assign]
     evaluate(model, data, batch_size=train_cfg.eval_batch_size, verify=False, progress=False)
-    return rows
+    return rows, smooth
 
 
 def feature_stats(fit: list[torch.Tensor]) -> None:
@@ -100,7 +109,9 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(1)
     torch.manual_seed(0)
-    rows = collect(args)
+    rows, smooth = collect(args)
+    c2, c4, c8 = torch.stack(smooth).median(0).values.tolist()
+    print(f"cos of fine pixel features 2 / 4 / 8 px apart: {c2:.3f} / {c4:.3f} / {c8:.3f}")
     fit, test = (
         [torch.cat([r[i] for r in part]) for i in range(4)]
         for part in (rows[: args.fit_pairs], rows[args.fit_pairs :])
