@@ -747,9 +747,11 @@ class ReferenceModel(nn.Module):
                 cfg.centre_features,
             )
             corr = corr._replace(pixels=subpixel_pixels(corr, expected, point_sets, cfg.per_patch))
-        x, offsets = self._offsets(e, corr, points, K)
         if cfg.use_dct if use_dct is None else use_dct:
+            x, offsets = self._offsets(e, corr, points, K)
             x = x + offsets
+        else:  # the head's work (for "neighbours" a kNN search) only where it is used
+            x = gather(points, corr.point_idx)
         pixels = corr.pixels.expand(b, -1, -1)
         # with a verified rigid motion, BPnP refines from it on the matches it reprojects
         # within verify_threshold (and, with fine_verify, that agree with it in 3-D);
