@@ -25,12 +25,12 @@ from typing import Any
 
 import torch
 import torch.nn.functional as F
+from _diag import load_run
 from diag_dct_oracle import lifted_targets
 
 from diffreg_ops import NeighbourCorrespondenceTuning
-from diffreg_ops.models import ReferenceModel, evaluate, knn, load_checkpoint, load_config
+from diffreg_ops.models import evaluate, knn
 from diffreg_ops.models._geometry import gather
-from diffreg_ops.models.train import make_dataset
 
 
 def collect(
@@ -38,13 +38,7 @@ def collect(
 ) -> tuple[list[tuple[torch.Tensor, ...]], list[torch.Tensor]]:
     """Per pair: (f2 (M, C), neighbour features (M, k, C), x_j - x (M, k, 3), target - x);
     per batch: the median cosine of fine pixel features 2, 4 and 8 px apart (3,)."""
-    model_cfg, data_cfg, train_cfg = load_config(args.config)
-    data_cfg.test_root = args.root
-    data = make_dataset(data_cfg, "test")
-    base, _ = load_checkpoint(args.checkpoint)
-    model = ReferenceModel(base.config.with_inference_settings(model_cfg))
-    model.load_state_dict(base.state_dict())
-    model.eval()
+    model, data, train_cfg = load_run(args.config, args.checkpoint, args.root)
     seen: dict[str, Any] = {}
     rows: list[tuple[torch.Tensor, ...]] = []
     smooth: list[torch.Tensor] = []
@@ -107,7 +101,6 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=4000)
     ap.add_argument("--hidden", type=int, default=64)
     args = ap.parse_args()
-    torch.set_num_threads(1)
     torch.manual_seed(0)
     rows, smooth = collect(args)
     c2, c4, c8 = torch.stack(smooth).median(0).values.tolist()

@@ -22,22 +22,14 @@ The result is paired against a cached evaluation of the same checkpoint on the s
 from __future__ import annotations
 
 import argparse
-import pickle
 from typing import Any
 
 import torch
+from _diag import load_run, paired_summary
 
 from diffreg_ops.camera import backproject_pixels, transform_points
-from diffreg_ops.models import (
-    ReferenceModel,
-    evaluate,
-    knn,
-    load_checkpoint,
-    load_config,
-    set_features,
-)
+from diffreg_ops.models import evaluate, knn, set_features
 from diffreg_ops.models._geometry import gather
-from diffreg_ops.models.train import make_dataset
 
 
 def lifted_targets(b: Any, pixels: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -62,14 +54,7 @@ def main() -> None:
     ap.add_argument("--tau", type=float, default=0.0)
     ap.add_argument("--baseline", required=True, help="a pickled evaluation to pair with")
     args = ap.parse_args()
-    torch.set_num_threads(1)
-    model_cfg, data_cfg, train_cfg = load_config(args.config)
-    data_cfg.test_root = args.root
-    data = make_dataset(data_cfg, "test")
-    base, _ = load_checkpoint(args.checkpoint)
-    model = ReferenceModel(base.config.with_inference_settings(model_cfg))
-    model.load_state_dict(base.state_dict())
-    model.eval()
+    model, data, train_cfg = load_run(args.config, args.checkpoint, args.root)
     seen: dict[str, Any] = {}
     batch, correspondences, offsets = data.batch, model._correspondences, model._offsets
 
@@ -91,7 +76,7 @@ def main() -> None:
         cand = gather(points, nbrs)  # (B, M, k, 3)
         if args.mode == "knn":
             pick = (cand - target[:, :, None]).norm(dim=-1).argmin(-1)
-            y = gather(cand.flatten(1, 2), pick + args.k * torch.arange(pick.shape[1]))
+            y = torch.take_along_dim(cand, pick[..., None, None], dim=2)[:, :, 0]
         elif args.mode == "reach":
             y = torch.where(((target - x).norm(dim=-1) < args.reach)[..., None], target, x)
         else:
@@ -104,8 +89,7 @@ def main() -> None:
             if args.tau > 0:
                 y = ((sim / args.tau).softmax(-1)[..., None] * cand).sum(2)
             else:
-                pick = sim.argmax(-1)
-                y = gather(cand.flatten(1, 2), pick + args.k * torch.arange(pick.shape[1]))
+                y = torch.take_along_dim(cand, sim.argmax(-1)[..., None, None], dim=2)[:, :, 0]
         y = torch.where(ok[..., None], y, x)
         moves.append((y - x).norm(dim=-1)[ok])
         return y, torch.zeros_like(off)
@@ -113,17 +97,9 @@ def main() -> None:
     data.batch = batch_hook  # type: ignore[method-assign]
     model._correspondences, model._offsets = stash, oracle  # type: ignore[method-assign]
     ev = evaluate(model, data, batch_size=train_cfg.eval_batch_size, verify=False, progress=False)
-    with open(args.baseline, "rb") as f:
-        first = pickle.load(f)
-    s, s0 = ev.summary(), first.summary()
-    lo, hi = ev.registration_recall_interval()
-    d, dlo, dhi = ev.registration_recall_difference(first)
     print(
-        f"{args.mode} (k {args.k}, reach {args.reach}, tau {args.tau}): RR"
-        f" {100 * s.registration_recall:.1f} [{100 * lo:.1f}-{100 * hi:.1f}], paired"
-        f" {100 * d:+.1f} [{100 * dlo:+.1f}, {100 * dhi:+.1f}]; IR {100 * s.inlier_ratio:.1f}"
-        f" (baseline {100 * s0.inlier_ratio:.1f}), FMR {100 * s.feature_matching_recall:.1f},"
-        f" RRE {s.rre:.2f}, RTE {s.rte:.3f}; median move"
+        f"{args.mode} (k {args.k}, reach {args.reach}, tau {args.tau}):"
+        f" {paired_summary(ev, args.baseline)}; median move"
         f" {1000 * torch.cat(moves).median().item():.1f} mm"
     )
 

@@ -15,20 +15,13 @@ result is paired against a cached evaluation of the same checkpoint on the same 
 from __future__ import annotations
 
 import argparse
-import pickle
 from typing import Any
 
 import torch
+from _diag import load_run, paired_summary
 
-from diffreg_ops.models import (
-    ReferenceModel,
-    evaluate,
-    load_checkpoint,
-    load_config,
-    set_features,
-)
+from diffreg_ops.models import ReferenceModel, evaluate, set_features
 from diffreg_ops.models._geometry import gather
-from diffreg_ops.models.train import make_dataset
 
 
 def expected_points(
@@ -61,14 +54,7 @@ def main() -> None:
     ap.add_argument("--tau", type=float, default=0.1)
     ap.add_argument("--baseline", required=True, help="a pickled evaluation to pair with")
     args = ap.parse_args()
-    torch.set_num_threads(1)
-    model_cfg, data_cfg, train_cfg = load_config(args.config)
-    data_cfg.test_root = args.root
-    data = make_dataset(data_cfg, "test")
-    base, _ = load_checkpoint(args.checkpoint)
-    model = ReferenceModel(base.config.with_inference_settings(model_cfg))
-    model.load_state_dict(base.state_dict())
-    model.eval()
+    model, data, train_cfg = load_run(args.config, args.checkpoint, args.root)
     correspondences, offsets, sets = model._correspondences, model._offsets, {}
 
     def stash(e, patch_idx, node_idx, score):  # type: ignore[no-untyped-def]
@@ -83,17 +69,7 @@ def main() -> None:
 
     model._correspondences, model._offsets = stash, expectation  # type: ignore[method-assign]
     ev = evaluate(model, data, batch_size=train_cfg.eval_batch_size, verify=False, progress=False)
-    with open(args.baseline, "rb") as f:
-        first = pickle.load(f)
-    s, s0 = ev.summary(), first.summary()
-    lo, hi = ev.registration_recall_interval()
-    d, dlo, dhi = ev.registration_recall_difference(first)
-    print(
-        f"tau {args.tau}: RR {100 * s.registration_recall:.1f} [{100 * lo:.1f}-{100 * hi:.1f}]"
-        f", paired {100 * d:+.1f} [{100 * dlo:+.1f}, {100 * dhi:+.1f}]; IR"
-        f" {100 * s.inlier_ratio:.1f} (baseline {100 * s0.inlier_ratio:.1f}), FMR"
-        f" {100 * s.feature_matching_recall:.1f}, RRE {s.rre:.2f}, RTE {s.rte:.3f}"
-    )
+    print(f"tau {args.tau}: {paired_summary(ev, args.baseline)}")
 
 
 if __name__ == "__main__":
