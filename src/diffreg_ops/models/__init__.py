@@ -16,6 +16,7 @@ from .encoders import (
     knn,
 )
 from .evaluation import evaluate, evaluate_config
+from .fine_attention import FineAttention
 from .geometric import DistanceEmbedding, PixelGeometry, lift_patches, lift_pixels
 from .learned_prior import (
     PixelLatents,
@@ -60,6 +61,7 @@ __all__ = [
     "DataConfig",
     "DistanceEmbedding",
     "Encoding",
+    "FineAttention",
     "ImageEncoder",
     "ImageFeatures",
     "ModelConfig",
