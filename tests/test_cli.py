@@ -100,14 +100,17 @@ def test_demo_returns_the_metrics_it_printed(capsys: pytest.CaptureFixture[str])
     assert f"RTE (registered pairs):          {100 * res['rte_m']:.1f} cm" in out
 
 
-def test_the_shipped_demo_registers_both_pairs_with_mostly_correct_inliers(
-    tmp_path: Path,
-) -> None:
+def test_the_shipped_demo_registers_both_pairs_on_the_learnt_path(tmp_path: Path) -> None:
     from diffreg_ops.demo import run_demo
+    from diffreg_ops.models import load_pretrained
 
+    cfg = load_pretrained().config
+    assert cfg.coarse_verify == 0 and not cfg.fine_verify  # no 3-D fit gives the pose
     res = run_demo(out=tmp_path / "demo.png")  # the defaults: what `diffreg-ops demo` runs
     assert res["rr"] == 1.0 and res["converged"] == 1.0
-    assert res["inliers_correct"] > 0.5  # the figure's correspondences: mostly green
+    # the figure's correspondences (the pose's inliers) are right more often than the
+    # matches at large (37 % against an IR of 21 % on the shipped checkpoint)
+    assert res["inliers_correct"] > max(0.3, res["ir"])
 
 
 def test_bench_without_benchmarks_folder_fails_clearly(

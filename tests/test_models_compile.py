@@ -15,6 +15,7 @@ from __future__ import annotations
 import dataclasses
 import os
 from functools import lru_cache
+from importlib import resources
 from typing import Any
 from unittest import mock
 
@@ -22,11 +23,13 @@ import pytest
 import torch
 
 from diffreg_ops.data import SyntheticPairs
-from diffreg_ops.models import ReferenceModel, encoders, farthest_point_sampling
+from diffreg_ops.models import ReferenceModel, encoders, farthest_point_sampling, load_config
 from diffreg_ops.models._geometry import gather
 from diffreg_ops.models.train import PreparedPairs, load_pretrained
 
 from .helpers import count_syncs
+
+VERIFIED = str(resources.files("diffreg_ops.models").joinpath("configs/reference_verified.toml"))
 
 heavy_compile = pytest.mark.skipif(
     os.environ.get("DIFFREG_OPS_COMPILE_TESTS") != "1",
@@ -55,11 +58,16 @@ def _pairs() -> PreparedPairs:
     return PreparedPairs(SyntheticPairs(1, 2, seed=7), 2048)
 
 
-def _model(dtype: torch.dtype = torch.float32) -> tuple[ReferenceModel, list[torch.Tensor]]:
+def _model(
+    dtype: torch.dtype = torch.float32, verified: bool = False
+) -> tuple[ReferenceModel, list[torch.Tensor]]:
     """The shipped model on two held-out-like pairs: trained, so that the training step's
-    BPnP pose converges and the render / CSD terms enter the loss."""
+    BPnP pose converges and the render / CSD terms enter the loss; with ``verified``, the
+    inference settings of ``reference_verified.toml`` (the depth verification)."""
     torch.manual_seed(0)
     model = load_pretrained().to(dtype)
+    if verified:
+        model.config = model.config.with_inference_settings(load_config(VERIFIED)[0])
     model.config = dataclasses.replace(model.config, test_patches=32, ransac_hypotheses=256)
     b = _pairs().batch([0, 1])
     args = [b.image, b.points, b.K, b.depth, b.R, b.t]
@@ -87,16 +95,15 @@ def _check_training_step(backend: str, dtype: torch.dtype, rtol: float) -> None:
     assert float((gw - gg).norm() / gw.norm()) < rtol
 
 
-def _check_register(
-    backend: str, dtype: torch.dtype, rtol: float, verify: bool | None = None
-) -> None:
-    model, args = _model(dtype)
+def _check_register(backend: str, dtype: torch.dtype, rtol: float, verified: bool) -> None:
+    model, args = _model(dtype, verified)
+    assert (model.config.coarse_verify > 0) == verified
     model.eval()
     gen = lambda: torch.Generator().manual_seed(0)
-    want = model.register(*args[:4], verify=verify, generator=gen())
+    want = model.register(*args[:4], generator=gen())
     torch._dynamo.reset()
     compiled = torch.compile(model.register, backend=backend)
-    got = compiled(*args[:4], verify=verify, generator=gen())
+    got = compiled(*args[:4], generator=gen())
     assert torch.equal(want.pixels, got.pixels)
     torch.testing.assert_close(got.R, want.R, rtol=rtol, atol=rtol)
     torch.testing.assert_close(got.t, want.t, rtol=rtol, atol=rtol)
@@ -111,15 +118,15 @@ def _model_syncs(B: int) -> dict[str, Any]:
 
 
 def _model_syncs_cuda_path(B: int) -> dict[str, Any]:
-    model, args = _model()
-    args = [a[:B] for a in args]
     gen = lambda: torch.Generator().manual_seed(0)
     out: dict[str, Any] = {}
-    model.eval()
-    for name, verify in (("register", None), ("register, verify=False", False)):
-        model.register(*args[:4], verify=verify, generator=gen())  # warm-up
+    for name, verified in (("register, verified", True), ("register", False)):
+        model, args = _model(verified=verified)
+        args = [a[:B] for a in args]
+        model.eval()
+        model.register(*args[:4], generator=gen())  # warm-up
         with count_syncs() as out[name]:
-            model.register(*args[:4], verify=verify, generator=gen())
+            model.register(*args[:4], generator=gen())
     model.train()
     model(*args, generator=gen())  # warm-up
     with count_syncs() as out["training forward"]:
@@ -136,10 +143,10 @@ def test_host_synchronisations_of_the_model() -> None:
     the backward reads nothing."""
     one, two = _model_syncs(1), _model_syncs(2)
     for counts in (one, two):
-        assert counts["register"] == {"Tensor.tolist": 1}
+        assert counts["register, verified"] == {"Tensor.tolist": 1}
         assert sum(counts["training backward"].values()) == 0
     # (the learnt path: the coarse PnP's RANSAC, then the fine level's seeded refinement)
-    for name, fixed in (("register, verify=False", 15), ("training forward", 12)):
+    for name, fixed in (("register", 15), ("training forward", 12)):
         for counts in (one, two):
             c = counts[name]
             assert sum(c.values()) - c["aten.is_nonzero"] == fixed, (name, c)
@@ -149,9 +156,9 @@ def test_training_step_compiled_aot_eager() -> None:
     _check_training_step("aot_eager", torch.float32, 1e-4)
 
 
-@pytest.mark.parametrize("verify", [None, False], ids=["verified", "learnt path"])
-def test_register_compiled_aot_eager(verify: bool | None) -> None:
-    _check_register("aot_eager", torch.float32, 1e-4, verify)
+@pytest.mark.parametrize("verified", [True, False], ids=["verified", "learnt path"])
+def test_register_compiled_aot_eager(verified: bool) -> None:
+    _check_register("aot_eager", torch.float32, 1e-4, verified)
 
 
 # Inductor in float64. In float32 its kernels round differently from eager's, and the
@@ -184,6 +191,6 @@ def test_the_image_encoder_stays_out_of_a_compiled_graph() -> None:
 
 
 @heavy_compile
-@pytest.mark.parametrize("verify", [None, False], ids=["verified", "learnt path"])
-def test_register_compiled_inductor(verify: bool | None) -> None:
-    _check_register("inductor", torch.float64, 1e-6, verify)
+@pytest.mark.parametrize("verified", [True, False], ids=["verified", "learnt path"])
+def test_register_compiled_inductor(verified: bool) -> None:
+    _check_register("inductor", torch.float64, 1e-6, verified)

@@ -2,11 +2,11 @@
 
 It renders synthetic image / point cloud pairs (:class:`~diffreg_ops.data.SyntheticPairs`,
 scenes held out from training), registers them with the reference model's shipped
-checkpoint (:func:`~diffreg_ops.models.load_pretrained`: coarse matching verified with the
-image's depth, fine matching, DCT offsets, the verified motion refit on the fine matches
-that agree with it in 3-D, which is the pose: ``verified_pose = "rigid"``; a config without
-the verification gives the pose by :func:`~diffreg_ops.pnp_ransac` with
-:func:`~diffreg_ops.bpnp` refinement), prints IR / FMR / RR / RRE / RTE and the time, and
+checkpoint (:func:`~diffreg_ops.models.load_pretrained`: coarse matching, a coarse pose by
+:func:`~diffreg_ops.pnp_ransac` on the patch pairs, fine matching, DCT offsets, then
+:func:`~diffreg_ops.pnp_ransac` seeded with that pose and :func:`~diffreg_ops.bpnp`
+refinement; no 3-D fit: a config with the depth verification, ``reference_verified.toml``,
+takes a rigid fit as the pose instead), prints IR / FMR / RR / RRE / RTE and the time, and
 writes a picture like the paper's qualitative figure, one row per pair: the image and the
 cloud side by side with the correspondences the pose was fitted to (the inliers of the fit;
 green within 5 cm under the ground truth, red otherwise), and the cloud projected under the
@@ -399,6 +399,10 @@ def run_demo(
                 print(f"  -> bpnp refinement from it on those within {cfg.verify_threshold:g} px")
         else:
             print(f"  bpnp refinement from it on the matches within {cfg.verify_threshold:g} px")
+    elif cfg.coarse_pnp > 0:
+        print("  reference model (shipped checkpoint): coarse matching -> coarse PnP")
+        print("  (pnp_ransac on the patch pairs) -> fine matching -> DCT -> pnp_ransac from")
+        print("  that pose -> bpnp refinement (no 3-D fit)")
     else:
         print("  reference model (shipped checkpoint): coarse-to-fine matching -> DCT ->")
         print("  pnp_ransac -> bpnp refinement")
