@@ -60,6 +60,8 @@ INFERENCE_KEYS = (
     "coarse_seed",
     "fine_weighted",
     "coarse_rank",
+    "guided_sigma",
+    "guided_fine_sigma",
     "subpixel",
     "fine_window",
     "ransac_threshold",
@@ -169,6 +171,16 @@ class ModelConfig:
             the coarse PnP's pose projects within this distance of the patch's centre are
             matched first (:func:`~diffreg_ops.models.rank_by_pose`, the 2-D counterpart
             of ``coarse_verify``'s ranking); 0: the best-scoring pairs.
+        guided_sigma: inference: a second matching pass guided by the first pass's pose
+            (wherever PnP-RANSAC gives that pose, not with a verified one): the coarse
+            scores get the log-prior of that pose (:func:`~diffreg_ops.models.pose_prior_logits`,
+            this ``sigma``, in units of the rays ``x/z``: a pixel is ``1 / f``), the
+            fine scores ``guided_fine_sigma``'s, and PnP-RANSAC refines from the first pose
+            on the new matches (``verify_threshold``), as guided matching in structure
+            from motion does. Only 2-D / 3-D matches and the library's PnP layers; 0: off.
+        guided_fine_sigma: inference, with ``guided_sigma``: pixels, the fine level's
+            reprojection prior under the first pose
+            (:func:`~diffreg_ops.models.reprojection_prior_logits`); 0: none.
         subpixel: inference: each fine match's pixel is the expectation of its point's
             softmax over the patch's fine pixels (:func:`~diffreg_ops.models.subpixel_expectation`)
             instead of the best fine pixel.
@@ -245,6 +257,8 @@ class ModelConfig:
     coarse_seed: str = "refine"
     fine_weighted: bool = False
     coarse_rank: float = 0.0
+    guided_sigma: float = 0.0
+    guided_fine_sigma: float = 0.0
     subpixel: bool = False
     fine_subpixel: float = 0.0
     hessian: str = "exact"
@@ -290,6 +304,13 @@ class ModelConfig:
             raise ValueError(f"coarse_pnp: expected >= 0 pixels, got {self.coarse_pnp!r}")
         if not self.coarse_rank >= 0:
             raise ValueError(f"coarse_rank: expected >= 0 pixels, got {self.coarse_rank!r}")
+        if not self.guided_sigma >= 0:
+            raise ValueError(f"guided_sigma: expected >= 0, got {self.guided_sigma!r}")
+        if not self.guided_fine_sigma >= 0:
+            got = self.guided_fine_sigma
+            raise ValueError(f"guided_fine_sigma: expected >= 0 pixels, got {got!r}")
+        if self.guided_fine_sigma > 0 and self.guided_sigma == 0:
+            raise ValueError("guided_fine_sigma: needs guided_sigma > 0 (the guided pass)")
         if self.fine_geometry and self.image_input != "rgbd":
             raise ValueError("fine_geometry: needs image_input = 'rgbd' (lifted pixels)")
         if self.fine_window < 1 or self.fine_window % 2 == 0:

@@ -35,6 +35,7 @@ __all__ = [
     "patch_overlaps",
     "patch_pixels",
     "pose_prior_logits",
+    "reprojection_prior_logits",
     "set_features",
     "subpixel_expectation",
     "subpixel_loss",
@@ -110,6 +111,61 @@ def pose_prior_logits(
         raise ValueError(f"sigma: expected > 0, got {sigma}")
     node_rays = ray_depth(transform_points(nodes, R, t))[..., :2]
     return torch.cdist(patch_rays, node_rays).square() / (-2.0 * sigma * sigma)
+
+
+def reprojection_prior_logits(
+    pixels: torch.Tensor,
+    points: torch.Tensor,
+    K: torch.Tensor,
+    R: torch.Tensor,
+    t: torch.Tensor,
+    sigma: float,
+) -> torch.Tensor:
+    r"""Log-prior of pixel-point pairs under a prior pose: :math:`-\|u_i - \pi(R x_j + t)\|^2
+    / (2 \sigma^2)`, inside each patch pair.
+
+    The fine-level counterpart of :func:`pose_prior_logits`: added (times the temperature)
+    to the fine similarities of :func:`fine_match` (its ``prior``), it prefers, among the
+    pixels and points of a patch pair, the pairs that the prior pose reprojects close to
+    each other (guided matching). Points behind the camera get ``-1e4``.
+
+    Args:
+        pixels: :math:`(B, K, S, 2)` pixels ``(u, v)`` of each patch pair's image side.
+        points: :math:`(B, K, G, 3)` points of each patch pair's cloud side (cloud frame).
+        K: :math:`(B, 3, 3)` intrinsics.
+        R: :math:`(B, 3, 3)` prior cloud-to-camera rotation.
+        t: :math:`(B, 3)` prior translation.
+        sigma: ``> 0``, pixels.
+
+    Returns:
+        :math:`(B, K, S, G)`, ``<= 0``.
+
+    Raises:
+        ShapeError: shapes that do not agree.
+        ValueError: a non-positive ``sigma``.
+
+    Example:
+        >>> K = torch.tensor([[[100.0, 0, 50], [0, 100, 50], [0, 0, 1]]])
+        >>> pix = torch.tensor([[[[50.0, 50.0], [60.0, 50.0]]]])
+        >>> pts = torch.tensor([[[[0.0, 0.0, 1.0]]]])
+        >>> eye, zero = torch.eye(3)[None], torch.zeros(1, 3)
+        >>> reprojection_prior_logits(pix, pts, K, eye, zero, 10.0).exp()
+        tensor([[[[1.0000],
+                  [0.6065]]]])
+    """
+    dims = check_shape(pixels, "pixels", ("B", "K", "S", 2))
+    check_shape(points, "points", ("B", "K", "G", 3), dims)
+    check_shape(K, "K", ("B", 3, 3), dims)
+    check_shape(R, "R", ("B", 3, 3), dims)
+    check_shape(t, "t", ("B", 3), dims)
+    if not sigma > 0:
+        raise ValueError(f"sigma: expected > 0, got {sigma}")
+    b, k, g = points.shape[:3]
+    uv, z = project_points(points.reshape(b, k * g, 3), K, R, t)
+    uv, z = uv.reshape(b, k, g, 2), z.reshape(b, k, g)
+    d2 = (pixels[:, :, :, None, :] - uv[:, :, None, :, :]).square().sum(-1)
+    logits = d2 / (-2.0 * sigma * sigma)
+    return logits.masked_fill(~(z > 0)[:, :, None, :], -1e4)
 
 
 class PatchOverlaps(NamedTuple):
@@ -372,6 +428,7 @@ def fine_match(
     per_patch: int,
     temperature: float = 0.1,
     centre: bool = False,
+    prior: torch.Tensor | None = None,
 ) -> Correspondences:
     """The ``per_patch`` best pixel-point pairs inside each matched patch pair.
 
@@ -386,6 +443,9 @@ def fine_match(
         temperature: dual-softmax temperature.
         centre: centre the features on each set's mean (:func:`set_features`); they are
             L2-normalised inside each set either way.
+        prior: :math:`(B, K, S, G)` log-prior of the pairs (e.g.
+            :func:`reprojection_prior_logits`), added to the similarities over the
+            temperature: the scores are those of ``sim + temperature * prior``.
 
     Returns:
         :class:`Correspondences` with ``M = K per_patch``.
@@ -409,6 +469,9 @@ def fine_match(
     f2 = set_features(fine_2d, pixel_sets, centre)
     f3 = set_features(fine_3d, point_sets, centre)
     sim = f2 @ f3.transpose(-1, -2)
+    if prior is not None:
+        check_shape(prior, "prior", (b, k, s, g))
+        sim = sim + temperature * prior
     scores = dual_softmax(sim, temperature).flatten(2)  # (B, K, S*G)
     top = scores.detach().topk(per_patch, dim=-1).indices
     fine_score = torch.gather(scores, 2, top)

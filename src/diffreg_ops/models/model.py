@@ -49,6 +49,7 @@ from .matching import (
     patch_overlaps,
     patch_pixels,
     pose_prior_logits,
+    reprojection_prior_logits,
     set_features,
     subpixel_expectation,
     subpixel_loss,
@@ -366,11 +367,27 @@ class ReferenceModel(nn.Module):
         patch_idx: torch.Tensor,
         node_idx: torch.Tensor,
         coarse_score: torch.Tensor,
+        guide: tuple[torch.Tensor, ...] | None = None,
     ) -> tuple[Correspondences, torch.Tensor, torch.Tensor]:
+        """The fine matches of the patch pairs, and their pixel and point sets; with
+        ``guide = (points, K, R, t)`` and ``guided_fine_sigma``, under the reprojection
+        prior of that pose (:func:`~diffreg_ops.models.reprojection_prior_logits`)."""
         cells = ImageEncoder.patch // ImageEncoder.stride
         pixel_sets = patch_pixels(patch_idx, *e.fine_shape, cells, self.config.fine_window)
         groups = e.groups
         point_sets = torch.gather(groups, 1, node_idx[..., None].expand(-1, -1, groups.shape[-1]))
+        prior = None
+        if guide is not None and self.config.guided_fine_sigma > 0:
+            points, K, R, t = guide
+            b = point_sets.shape[0]
+            prior = reprojection_prior_logits(
+                e.grid[pixel_sets].expand(b, -1, -1, -1),
+                gather(points, point_sets),
+                K.expand(b, 3, 3) if K.dim() == 2 else K,
+                R,
+                t,
+                self.config.guided_fine_sigma,
+            )
         corr = fine_match(
             e.fine_2d,
             e.fine_3d,
@@ -381,8 +398,59 @@ class ReferenceModel(nn.Module):
             self.config.per_patch,
             self.config.temperature,
             centre=self.config.centre_features,
+            prior=prior,
         )
         return corr, pixel_sets, point_sets
+
+    def _guided_pass(
+        self,
+        e: Encoding,
+        sim: torch.Tensor,
+        points: torch.Tensor,
+        K: torch.Tensor,
+        R0: torch.Tensor,
+        t0: torch.Tensor,
+        use_dct: bool | None,
+        generator: torch.Generator | None,
+    ) -> Registration:
+        """``register``'s second pass (``guided_sigma``): the matching again, guided by the
+        first pass's PnP pose ``(R0, t0)``, then PnP-RANSAC refining from that pose."""
+        cfg = self.config
+        b, nc = sim.shape[0], sim.shape[2]
+        prior = pose_prior_logits(e.patch_rays, e.nodes, R0.detach(), t0.detach(), cfg.guided_sigma)
+        scores = dual_softmax(sim + cfg.temperature * prior, cfg.temperature).flatten(1)
+        top = scores.topk(min(cfg.test_patches, scores.shape[1]), dim=1)
+        patch_idx, node_idx = top.indices // nc, top.indices % nc
+        guide = (points, K, R0.detach(), t0.detach())
+        corr, _, _ = self._correspondences(e, patch_idx, node_idx, top.values, guide)
+        if cfg.use_dct if use_dct is None else use_dct:
+            x, offsets = self._offsets(e, corr, points, K)
+            x = x + offsets
+        else:
+            x = gather(points, corr.point_idx)
+        sol = pnp_ransac(
+            x,
+            corr.pixels.expand(b, -1, -1),
+            K,
+            threshold=cfg.verify_threshold,
+            num_hypotheses=cfg.ransac_hypotheses,
+            hessian=cfg.hessian,
+            generator=generator,
+            pose_init=(R0, t0),
+            weights=corr.weight.to(x.dtype) if cfg.fine_weighted else None,
+        )
+        return Registration(
+            sol.R,
+            sol.t,
+            x,
+            corr.pixels,
+            corr.weight,
+            sol.inliers,
+            sol.converged,
+            patch_idx,
+            node_idx,
+            e.groups,
+        )
 
     def _offsets(
         self,
@@ -676,6 +744,7 @@ class ReferenceModel(nn.Module):
         sim = e.coarse_2d @ e.coarse_3d.transpose(1, 2)
         if e.patch_valid is not None:  # image patches without depth are never matched
             sim = sim.masked_fill(~e.patch_valid[..., None], -10.0)
+        plain_sim = sim
         if sigma > 0:
             if pose_prior is None:
                 eye = torch.eye(3, dtype=sim.dtype, device=sim.device)
@@ -796,6 +865,8 @@ class ReferenceModel(nn.Module):
                 weights=corr.weight.to(x.dtype) if cfg.fine_weighted else None,
             )
             R, t, inliers, converged = sol.R, sol.t, sol.inliers, sol.converged
+        if cfg.guided_sigma > 0 and verified is None and patch_pairs is None:
+            return self._guided_pass(e, plain_sim, points, K, R, t, use_dct, generator)
         return Registration(
             R,
             t,
