@@ -4,6 +4,7 @@ first pass's PnP pose, and the fine level's reprojection prior."""
 from __future__ import annotations
 
 import dataclasses
+import itertools
 
 import pytest
 import torch
@@ -106,10 +107,20 @@ def test_the_guided_pass_refines_from_the_first_pose_on_new_matches(
     calls.clear()
     model.register(*args, verify=False, generator=gen())
     assert len(calls) == 2
+    # more passes: each refines from the pose of the one before
+    calls.clear()
+    model.config = dataclasses.replace(model.config, coarse_verify=0.0, guided_passes=3)
+    reg = model.register(*args, generator=gen())
+    assert len(calls) == 4
+    for before, after in itertools.pairwise(calls):
+        assert torch.equal(after["pose_init"][0], before["R"])
+    torch.testing.assert_close(reg.R, calls[-1]["R"])
 
 
 def test_the_guided_settings_are_checked_inference_keys() -> None:
-    assert {"guided_sigma", "guided_fine_sigma"} <= set(INFERENCE_KEYS)
+    assert {"guided_sigma", "guided_fine_sigma", "guided_passes"} <= set(INFERENCE_KEYS)
+    with pytest.raises(ValueError, match="guided_passes"):
+        ModelConfig(guided_sigma=0.02, guided_passes=0)
     with pytest.raises(ValueError, match="guided_sigma"):
         ModelConfig(guided_sigma=-0.1)
     with pytest.raises(ValueError, match="guided_fine_sigma"):

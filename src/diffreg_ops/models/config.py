@@ -62,6 +62,7 @@ INFERENCE_KEYS = (
     "coarse_rank",
     "guided_sigma",
     "guided_fine_sigma",
+    "guided_passes",
     "subpixel",
     "fine_window",
     "ransac_threshold",
@@ -181,6 +182,8 @@ class ModelConfig:
         guided_fine_sigma: inference, with ``guided_sigma``: pixels, the fine level's
             reprojection prior under the first pose
             (:func:`~diffreg_ops.models.reprojection_prior_logits`); 0: none.
+        guided_passes: inference, with ``guided_sigma``: guided passes, each under the
+            pose of the one before (``>= 1``).
         subpixel: inference: each fine match's pixel is the expectation of its point's
             softmax over the patch's fine pixels (:func:`~diffreg_ops.models.subpixel_expectation`)
             instead of the best fine pixel.
@@ -259,6 +262,7 @@ class ModelConfig:
     coarse_rank: float = 0.0
     guided_sigma: float = 0.0
     guided_fine_sigma: float = 0.0
+    guided_passes: int = 1
     subpixel: bool = False
     fine_subpixel: float = 0.0
     hessian: str = "exact"
@@ -309,6 +313,8 @@ class ModelConfig:
         if not self.guided_fine_sigma >= 0:
             got = self.guided_fine_sigma
             raise ValueError(f"guided_fine_sigma: expected >= 0 pixels, got {got!r}")
+        if self.guided_passes < 1:
+            raise ValueError(f"guided_passes: expected >= 1, got {self.guided_passes!r}")
         if self.guided_fine_sigma > 0 and self.guided_sigma == 0:
             raise ValueError("guided_fine_sigma: needs guided_sigma > 0 (the guided pass)")
         if self.fine_geometry and self.image_input != "rgbd":

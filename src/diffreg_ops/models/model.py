@@ -413,8 +413,8 @@ class ReferenceModel(nn.Module):
         use_dct: bool | None,
         generator: torch.Generator | None,
     ) -> Registration:
-        """``register``'s second pass (``guided_sigma``): the matching again, guided by the
-        first pass's PnP pose ``(R0, t0)``, then PnP-RANSAC refining from that pose."""
+        """``register``'s guided pass (``guided_sigma``): the matching again, guided by the
+        previous pass's PnP pose ``(R0, t0)``, then PnP-RANSAC refining from that pose."""
         cfg = self.config
         b, nc = sim.shape[0], sim.shape[2]
         prior = pose_prior_logits(e.patch_rays, e.nodes, R0.detach(), t0.detach(), cfg.guided_sigma)
@@ -866,7 +866,10 @@ class ReferenceModel(nn.Module):
             )
             R, t, inliers, converged = sol.R, sol.t, sol.inliers, sol.converged
         if cfg.guided_sigma > 0 and verified is None and patch_pairs is None:
-            return self._guided_pass(e, plain_sim, points, K, R, t, use_dct, generator)
+            for _ in range(cfg.guided_passes):
+                reg = self._guided_pass(e, plain_sim, points, K, R, t, use_dct, generator)
+                R, t = reg.R, reg.t
+            return reg
         return Registration(
             R,
             t,
