@@ -100,3 +100,34 @@ def test_bad_input_is_named() -> None:
         att.double()(f2, p2, f3[..., :4], p3)
     with pytest.raises(ShapeError, match="valid_2d"):
         att.double()(f2, p2, f3, p3, valid[..., :2])
+
+
+def test_a_model_with_fresh_fine_attention_starts_where_the_plain_one_is() -> None:
+    from diffreg_ops.models import ModelConfig, ReferenceModel
+
+    from .helpers import TINY_RGBD
+    from .test_models_coarse_pose import _pair
+
+    torch.manual_seed(0)
+    plain = ReferenceModel(ModelConfig(**TINY_RGBD))
+    att = ReferenceModel(
+        ModelConfig(**TINY_RGBD, fine_attention_layers=1, fine_attention_heads=2)
+    )
+    missing, unexpected = att.load_state_dict(plain.state_dict(), strict=False)
+    assert unexpected == [] and missing and all(k.startswith("fine_attention.") for k in missing)
+    b = _pair()
+    args = (b.image, b.points, b.K, b.depth, b.R, b.t)
+    gen = lambda: torch.Generator().manual_seed(0)
+    want, got = plain(*args, generator=gen()), att(*args, generator=gen())
+    torch.testing.assert_close(got.fine, want.fine)
+    torch.testing.assert_close(got.coarse, want.coarse)
+    got.loss.backward()
+    assert float(att.fine_attention.out_2d.weight.grad.abs().sum()) > 0  # it learns
+    plain.eval(), att.eval()
+    r0 = plain.register(*args[:4], generator=gen())
+    r1 = att.register(*args[:4], generator=gen())
+    assert torch.equal(r0.pixels, r1.pixels) and torch.equal(r0.points_3d, r1.points_3d)
+    with pytest.raises(ValueError, match="fine_attention_layers"):
+        ModelConfig(fine_attention_layers=1)  # RGB input: no lifted pixels
+    with pytest.raises(ValueError, match="fine_attention_layers"):
+        ModelConfig(**TINY_RGBD, fine_attention_layers=1, subpixel=True)

@@ -109,6 +109,13 @@ class ModelConfig:
         fine_geometry: RGB-D only: add to each fine pixel's feature a description of its
             lifted point from the point features of the lifted pixels around it
             (:class:`~diffreg_ops.models.PixelGeometry`; new weights, zero at the start).
+        fine_attention_layers: RGB-D only: rounds of attention inside each patch pair
+            before the fine matching and the fine loss
+            (:class:`~diffreg_ops.models.FineAttention`: distance-biased self-attention on
+            each side, cross-attention both ways; new weights, its output zero at the
+            start); 0: none. Not with ``subpixel`` / ``fine_subpixel``.
+        fine_attention_heads: its heads (``fine_dim`` must be a multiple).
+        fine_attention_sigma: metres per unit of its embedded distances.
         fine_window: the fine level matches a patch pair's points against the fine pixels
             of the ``fine_window x fine_window`` image patches centred on its patch (odd;
             1: the patch alone; :func:`~diffreg_ops.models.patch_pixels`). Training and
@@ -245,6 +252,9 @@ class ModelConfig:
     per_patch: int = 4
     fine_window: int = 1
     fine_geometry: bool = False
+    fine_attention_layers: int = 0
+    fine_attention_heads: int = 4
+    fine_attention_sigma: float = 0.05
     dct_hidden: int = 64
     dct_head: str = "mlp"
     dct_neighbours: int = 16
@@ -319,6 +329,16 @@ class ModelConfig:
             raise ValueError("guided_fine_sigma: needs guided_sigma > 0 (the guided pass)")
         if self.fine_geometry and self.image_input != "rgbd":
             raise ValueError("fine_geometry: needs image_input = 'rgbd' (lifted pixels)")
+        if self.fine_attention_layers < 0:
+            got = self.fine_attention_layers
+            raise ValueError(f"fine_attention_layers: expected >= 0, got {got!r}")
+        if self.fine_attention_layers > 0 and self.image_input != "rgbd":
+            raise ValueError("fine_attention_layers: needs image_input = 'rgbd' (lifted pixels)")
+        if self.fine_attention_layers > 0 and (self.subpixel or self.fine_subpixel > 0):
+            raise ValueError(
+                "fine_attention_layers: not with subpixel / fine_subpixel (their expectation"
+                " reads the plain set features)"
+            )
         if self.fine_window < 1 or self.fine_window % 2 == 0:
             raise ValueError(f"fine_window: expected an odd number >= 1, got {self.fine_window!r}")
         if not self.delta >= 0:

@@ -429,6 +429,7 @@ def fine_match(
     temperature: float = 0.1,
     centre: bool = False,
     prior: torch.Tensor | None = None,
+    features: tuple[torch.Tensor, torch.Tensor] | None = None,
 ) -> Correspondences:
     """The ``per_patch`` best pixel-point pairs inside each matched patch pair.
 
@@ -446,6 +447,10 @@ def fine_match(
         prior: :math:`(B, K, S, G)` log-prior of the pairs (e.g.
             :func:`reprojection_prior_logits`), added to the similarities over the
             temperature: the scores are those of ``sim + temperature * prior``.
+        features: ``(f2, f3)``, :math:`(B, K, S, C)` and :math:`(B, K, G, C)` L2-normalised
+            features of the sets' pixels and points to compare (e.g.
+            :class:`~diffreg_ops.models.FineAttention`'s), in place of
+            :func:`set_features` of ``fine_2d`` and ``fine_3d``.
 
     Returns:
         :class:`Correspondences` with ``M = K per_patch``.
@@ -466,8 +471,13 @@ def fine_match(
     g = point_sets.shape[-1]
     if not 1 <= per_patch <= s * g:
         raise ValueError(f"per_patch: expected 1 <= per_patch <= {s * g}, got {per_patch}")
-    f2 = set_features(fine_2d, pixel_sets, centre)
-    f3 = set_features(fine_3d, point_sets, centre)
+    if features is None:
+        f2 = set_features(fine_2d, pixel_sets, centre)
+        f3 = set_features(fine_3d, point_sets, centre)
+    else:
+        f2, f3 = features
+        check_shape(f2, "features[0]", (b, k, s, "C"))
+        check_shape(f3, "features[1]", (b, k, g, f2.shape[-1]))
     sim = f2 @ f3.transpose(-1, -2)
     if prior is not None:
         check_shape(prior, "prior", (b, k, s, g))

@@ -40,6 +40,7 @@ from .attention import CoarseAttention
 from .coarse_pose import coarse_pnp, rank_by_pose
 from .config import ModelConfig
 from .encoders import ImageEncoder, PointEncoder, knn
+from .fine_attention import FineAttention
 from .geometric import PixelGeometry, lift_patches, lift_pixels
 from .learned_prior import load_trained_prior
 from .matching import (
@@ -136,6 +137,10 @@ class Encoding(NamedTuple):
             ``None`` for RGB input.
         fine_shape: ``(H_f, W_f)``.
         grid: :math:`(H_f W_f, 2)` pixel coordinates of the fine pixels.
+        fine_lifted: :math:`(B, H_f W_f, 3)` the fine pixels lifted with the image's depth
+            (camera frame; ``fine_attention_layers`` only, else ``None``).
+        fine_valid: :math:`(B, H_f W_f)` bool, fine pixels with depth (the same).
+        points: :math:`(B, N, 3)` the cloud (the same).
     """
 
     coarse_2d: torch.Tensor
@@ -149,6 +154,9 @@ class Encoding(NamedTuple):
     centres: torch.Tensor | None
     fine_shape: tuple[int, int]
     grid: torch.Tensor
+    fine_lifted: torch.Tensor | None = None
+    fine_valid: torch.Tensor | None = None
+    points: torch.Tensor | None = None
 
 
 @torch.compiler.disable
@@ -259,6 +267,16 @@ class ReferenceModel(nn.Module):
         self.pixel_geometry = (
             PixelGeometry(cfg.fine_dim, cfg.radius, gain=10.0) if cfg.fine_geometry else None
         )
+        self.fine_attention = (
+            FineAttention(
+                cfg.fine_dim,
+                cfg.fine_attention_layers,
+                cfg.fine_attention_heads,
+                cfg.fine_attention_sigma,
+            )
+            if cfg.fine_attention_layers > 0
+            else None
+        )
         if prior is not None and latent_fn is None:
             raise ValueError("latent_fn: required with a custom prior")
         self._prior, self._latent_fn = prior, latent_fn
@@ -347,6 +365,14 @@ class ReferenceModel(nn.Module):
                 c2, c3 = self.coarse_attention(c2, patch_rays, c3, ray_depth(pts.nodes))
         if self.config.centre_features:
             c2, c3 = c2 - c2.mean(1, keepdim=True), c3 - c3.mean(1, keepdim=True)
+        fine_lifted = fine_valid = None
+        if self.fine_attention is not None:
+            assert depth is not None  # fine attention needs an rgbd model
+            stride = ImageEncoder.stride
+            z = depth[:, 0, ::stride, ::stride].reshape(depth.shape[0], -1)
+            uv = fine_grid(image.shape[-2], image.shape[-1], stride, image)
+            fine_valid = z > 0
+            fine_lifted = backproject_pixels(uv.expand(z.shape[0], -1, -1), z, K)
         return Encoding(
             coarse_2d=F.normalize(c2, dim=-1),
             coarse_3d=F.normalize(c3, dim=-1),
@@ -359,7 +385,32 @@ class ReferenceModel(nn.Module):
             centres=centres,
             fine_shape=(hf, wf),
             grid=fine_grid(image.shape[-2], image.shape[-1], ImageEncoder.stride, image),
+            fine_lifted=fine_lifted,
+            fine_valid=fine_valid,
+            points=points if self.fine_attention is not None else None,
         )
+
+    def _set_pair_features(
+        self, e: Encoding, pixel_sets: torch.Tensor, point_sets: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The fine features of each patch pair's pixels and points, L2-normalised: the
+        (centred) set features, through :class:`~diffreg_ops.models.FineAttention` where the
+        model has it."""
+        centre = self.config.centre_features
+        if self.fine_attention is None:
+            return set_features(e.fine_2d, pixel_sets, centre), set_features(
+                e.fine_3d, point_sets, centre
+            )
+        assert e.fine_lifted is not None and e.fine_valid is not None and e.points is not None
+        b = pixel_sets.shape[0]
+        y2, y3 = self.fine_attention(
+            gather(e.fine_2d, pixel_sets),
+            gather(e.fine_lifted, pixel_sets),
+            gather(e.fine_3d, point_sets),
+            gather(e.points, point_sets),
+            torch.gather(e.fine_valid, 1, pixel_sets.reshape(b, -1)).reshape(pixel_sets.shape),
+        )
+        return F.normalize(y2, dim=-1), F.normalize(y3, dim=-1)
 
     def _correspondences(
         self,
@@ -399,6 +450,9 @@ class ReferenceModel(nn.Module):
             self.config.temperature,
             centre=self.config.centre_features,
             prior=prior,
+            features=self._set_pair_features(e, pixel_sets, point_sets)
+            if self.fine_attention is not None
+            else None,
         )
         return corr, pixel_sets, point_sets
 
@@ -545,9 +599,10 @@ class ReferenceModel(nn.Module):
         kp, s, g = pixel_sets.shape[1], pixel_sets.shape[2], point_sets.shape[2]
         c = e.fine_2d.shape[-1]
         rep = lambda x: x.repeat_interleave(kp, dim=0)
+        f2, f3 = self._set_pair_features(e, pixel_sets, point_sets)
         fine = fine_circle_loss(
-            set_features(e.fine_2d, pixel_sets, cfg.centre_features).reshape(b * kp, s, c),
-            set_features(e.fine_3d, point_sets, cfg.centre_features).reshape(b * kp, g, c),
+            f2.reshape(b * kp, s, c),
+            f3.reshape(b * kp, g, c),
             e.grid[pixel_sets].reshape(b * kp, s, 2),
             torch.gather(fine_depth, 1, pixel_sets.reshape(b, -1)).reshape(b * kp, s),
             gather(points, point_sets).reshape(b * kp, g, 3),
