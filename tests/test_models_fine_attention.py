@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+
 import pytest
 import torch
 
@@ -110,9 +112,7 @@ def test_a_model_with_fresh_fine_attention_starts_where_the_plain_one_is() -> No
 
     torch.manual_seed(0)
     plain = ReferenceModel(ModelConfig(**TINY_RGBD))
-    att = ReferenceModel(
-        ModelConfig(**TINY_RGBD, fine_attention_layers=1, fine_attention_heads=2)
-    )
+    att = ReferenceModel(ModelConfig(**TINY_RGBD, fine_attention_layers=1, fine_attention_heads=2))
     missing, unexpected = att.load_state_dict(plain.state_dict(), strict=False)
     assert unexpected == [] and missing and all(k.startswith("fine_attention.") for k in missing)
     b = _pair()
@@ -131,3 +131,26 @@ def test_a_model_with_fresh_fine_attention_starts_where_the_plain_one_is() -> No
         ModelConfig(fine_attention_layers=1)  # RGB input: no lifted pixels
     with pytest.raises(ValueError, match="fine_attention_layers"):
         ModelConfig(**TINY_RGBD, fine_attention_layers=1, subpixel=True)
+
+
+@pytest.mark.parametrize(
+    "backend",
+    [
+        "aot_eager",
+        pytest.param(
+            "inductor",
+            marks=pytest.mark.skipif(
+                os.environ.get("DIFFREG_OPS_COMPILE_TESTS") != "1",
+                reason="compiles for about 30 s; DIFFREG_OPS_COMPILE_TESTS=1 runs it",
+            ),
+        ),
+    ],
+)
+def test_fine_attention_compiles_to_the_eager_values(backend: str) -> None:
+    f2, p2, f3, p3, valid = _inputs(6)
+    att = _trained(2)
+    want = att(f2, p2, f3, p3, valid)
+    torch._dynamo.reset()
+    got = torch.compile(att, backend=backend)(f2, p2, f3, p3, valid)
+    for a, b in zip(got, want, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-6, atol=1e-12)

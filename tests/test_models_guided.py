@@ -127,3 +127,15 @@ def test_the_guided_settings_are_checked_inference_keys() -> None:
         ModelConfig(guided_sigma=0.02, guided_fine_sigma=-1.0)
     with pytest.raises(ValueError, match="guided_fine_sigma"):
         ModelConfig(guided_fine_sigma=4.0)  # needs the guided pass
+
+
+def test_the_reprojection_prior_compiles_to_the_eager_values() -> None:
+    g = torch.Generator().manual_seed(3)
+    pts = torch.rand(2, 3, 5, 3, generator=g, dtype=torch.float64) + torch.tensor([0, 0, 1.0])
+    pix = 100 * torch.rand(2, 3, 4, 2, generator=g, dtype=torch.float64)
+    K, R = K1.expand(2, 3, 3), torch.eye(3, dtype=torch.float64).expand(2, 3, 3)
+    t = torch.zeros(2, 3, dtype=torch.float64)
+    want = reprojection_prior_logits(pix, pts, K, R, t, 3.0)
+    torch._dynamo.reset()
+    got = torch.compile(reprojection_prior_logits)(pix, pts, K, R, t, 3.0)
+    torch.testing.assert_close(got, want, rtol=1e-12, atol=1e-12)
