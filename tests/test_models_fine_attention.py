@@ -51,6 +51,21 @@ def test_a_fresh_module_gives_the_centred_set_features() -> None:
     torch.testing.assert_close(y3, set_features(f3.reshape(b, k * g, c), sets))
 
 
+def test_the_attention_cannot_add_what_every_member_shares() -> None:
+    f2, p2, f3, p3, valid = _inputs(7)
+    att = _trained(3)
+    for lin in (att.out_2d, att.out_3d):
+        torch.nn.init.constant_(lin.bias, 10.0)  # a shared component, large
+    y2, y3 = att(f2, p2, f3, p3, valid)
+    fresh = FineAttention(8, layers=1, heads=2).double()
+    x2, x3 = fresh(f2, p2, f3, p3, valid)  # the set features alone
+    zero = torch.zeros(2, 3, 8, dtype=torch.float64)
+    w = valid[..., None].double()
+    torch.testing.assert_close(((y2 - x2) * w).sum(2), zero)
+    torch.testing.assert_close((y3 - x3).mean(2), zero)
+    assert float((y2 - x2).abs().max()) > 1e-3  # it does add something
+
+
 def test_the_output_is_invariant_to_the_frame_of_either_side() -> None:
     f2, p2, f3, p3, valid = _inputs(1)
     att = _trained()

@@ -9,7 +9,9 @@ rounds of self-attention inside each side, biased by the pairwise 3-D distances 
 tokens (lifted pixels in the camera frame, cloud points in the cloud frame; invariant to
 the unknown pose, :class:`~diffreg_ops.models.DistanceEmbedding`), and cross-attention
 between the two sides on content. Its output is added to the centred set features through
-a projection that starts at zero, so a model that gets it starts where it was.
+a projection that starts at zero, so a model that gets it starts where it was; that output
+is centred on each set's mean, so that the attention cannot make a set's members alike
+(what the fine circle loss rewards over poor features: a first training run did).
 """
 
 from __future__ import annotations
@@ -86,7 +88,8 @@ class FineAttention(nn.Module):
         Returns:
             ``(feats_2d, feats_3d)``: each side centred on its set's mean and L2-normalised
             (as :func:`~diffreg_ops.models.set_features` gives them), plus the attention's
-            projected output; the same shapes.
+            projected output centred on its set's mean (of the pixels with depth); the same
+            shapes.
 
         Raises:
             ShapeError: shapes that do not agree.
@@ -119,6 +122,14 @@ class FineAttention(nn.Module):
             h2 = self.blocks[i](h2, h2, bias_2d)
             h3 = self.blocks[i + 1](h3, h3, bias_3d)
             h2, h3 = self.blocks[i + 2](h2, h3), self.blocks[i + 3](h3, h2, cross)
-        y2 = x2 + self.out_2d(h2) / scale
-        y3 = x3 + self.out_3d(h3) / scale
+        # its output centred: the attention may not add what every member of a set shares
+        # (a set of alike members is a minimum of the fine circle loss: 0.95, against 1.77
+        # for the shipped features, and a first training run collapsed into it)
+        o2, o3 = self.out_2d(h2) / scale, self.out_3d(h3) / scale
+        if valid is None:
+            y2 = x2 + o2 - o2.mean(1, keepdim=True)
+        else:  # the mean of the pixels with depth (the others read nothing of them)
+            w = valid[..., None].to(o2.dtype)
+            y2 = x2 + o2 - (o2 * w).sum(1, keepdim=True) / w.sum(1, keepdim=True).clamp_min(1)
+        y3 = x3 + o3 - o3.mean(1, keepdim=True)
         return y2.reshape(b, k, s, c), y3.reshape(b, k, g, c)
