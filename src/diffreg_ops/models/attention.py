@@ -56,6 +56,7 @@ class CoarseAttention(nn.Module):
             the self-attention, no position embeddings.
         offsets: geometric mode: the biases also read the offsets between the tokens
             (translation-invariant only; :class:`~diffreg_ops.models.DistanceEmbedding`).
+        sigma: geometric mode: metres per unit of the embedded distances.
 
     Raises:
         ValueError: bad sizes.
@@ -75,6 +76,7 @@ class CoarseAttention(nn.Module):
         heads: int = 4,
         geometric: bool = False,
         offsets: bool = False,
+        sigma: float = 0.2,
     ) -> None:
         super().__init__()
         if dim < 1 or layers < 0 or heads < 1 or dim % heads:
@@ -83,8 +85,8 @@ class CoarseAttention(nn.Module):
             )
         self.geometric = geometric
         if geometric:
-            self.dist_2d = DistanceEmbedding(heads, offsets=offsets)
-            self.dist_3d = DistanceEmbedding(heads, offsets=offsets)
+            self.dist_2d = DistanceEmbedding(heads, sigma=sigma, offsets=offsets)
+            self.dist_3d = DistanceEmbedding(heads, sigma=sigma, offsets=offsets)
         else:
             self.pos_2d = nn.Sequential(nn.Linear(2, dim), nn.ReLU(), nn.Linear(dim, dim))
             self.pos_3d = nn.Sequential(nn.Linear(3, dim), nn.ReLU(), nn.Linear(dim, dim))

@@ -23,8 +23,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from .._checks import check_shape
-from .attention import _Block
-from .geometric import DistanceEmbedding
+from .attention import CoarseAttention
 
 __all__ = ["FineAttention"]
 
@@ -56,10 +55,8 @@ class FineAttention(nn.Module):
             raise ValueError(
                 f"FineAttention: bad sizes dim={dim}, layers={layers}, heads={heads}, sigma={sigma}"
             )
-        self.heads = heads
-        self.dist_2d = DistanceEmbedding(heads, sigma=sigma)
-        self.dist_3d = DistanceEmbedding(heads, sigma=sigma)
-        self.blocks = nn.ModuleList(_Block(dim, heads) for _ in range(4 * layers))
+        # the rounds are CoarseAttention's geometric ones, run on each patch pair's sets
+        self.attention = CoarseAttention(dim, layers, heads, geometric=True, sigma=sigma)
         self.out_2d = nn.Linear(dim, dim)
         self.out_3d = nn.Linear(dim, dim)
         for lin in (self.out_2d, self.out_3d):  # start as the identity on the features
@@ -111,20 +108,13 @@ class FineAttention(nn.Module):
         x3 = feats_3d - feats_3d.mean(2, keepdim=True)
         x2 = F.normalize(x2, dim=-1).reshape(b * k, s, c)
         x3 = F.normalize(x3, dim=-1).reshape(b * k, g, c)
-        bias_2d = self.dist_2d(pos_2d.reshape(b * k, s, 3).to(x2.dtype), valid)
-        bias_3d = self.dist_3d(pos_3d.reshape(b * k, g, 3).to(x3.dtype))
-        cross = None
-        if valid is not None:  # points attend to pixels with depth only
-            cross = (~valid[:, None, None, :]).to(x2.dtype) * -1e4
-            cross = cross.expand(-1, self.heads, g, -1)
-        h2, h3 = x2 * scale, x3 * scale
-        for i in range(0, len(self.blocks), 4):
-            h2 = self.blocks[i](h2, h2, bias_2d)
-            h3 = self.blocks[i + 1](h3, h3, bias_3d)
-            h2, h3 = self.blocks[i + 2](h2, h3), self.blocks[i + 3](h3, h2, cross)
-        # its output centred: the attention may not add what every member of a set shares
-        # (a set of alike members is a minimum of the fine circle loss: 0.95, against 1.77
-        # for the shipped features, and a first training run collapsed into it)
+        h2, h3 = self.attention(
+            x2 * scale,
+            pos_2d.reshape(b * k, s, 3).to(x2.dtype),
+            x3 * scale,
+            pos_3d.reshape(b * k, g, 3).to(x3.dtype),
+            valid,
+        )
         o2, o3 = self.out_2d(h2) / scale, self.out_3d(h3) / scale
         if valid is None:
             y2 = x2 + o2 - o2.mean(1, keepdim=True)
