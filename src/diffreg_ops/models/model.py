@@ -365,14 +365,14 @@ class ReferenceModel(nn.Module):
                 c2, c3 = self.coarse_attention(c2, patch_rays, c3, ray_depth(pts.nodes))
         if self.config.centre_features:
             c2, c3 = c2 - c2.mean(1, keepdim=True), c3 - c3.mean(1, keepdim=True)
+        grid = fine_grid(image.shape[-2], image.shape[-1], ImageEncoder.stride, image)
         fine_lifted = fine_valid = None
         if self.fine_attention is not None:
             assert depth is not None  # fine attention needs an rgbd model
             stride = ImageEncoder.stride
             z = depth[:, 0, ::stride, ::stride].reshape(depth.shape[0], -1)
-            uv = fine_grid(image.shape[-2], image.shape[-1], stride, image)
             fine_valid = z > 0
-            fine_lifted = backproject_pixels(uv.expand(z.shape[0], -1, -1), z, K)
+            fine_lifted = backproject_pixels(grid.expand(z.shape[0], -1, -1), z, K)
         return Encoding(
             coarse_2d=F.normalize(c2, dim=-1),
             coarse_3d=F.normalize(c3, dim=-1),
@@ -384,7 +384,7 @@ class ReferenceModel(nn.Module):
             patch_valid=patch_valid,
             centres=centres,
             fine_shape=(hf, wf),
-            grid=fine_grid(image.shape[-2], image.shape[-1], ImageEncoder.stride, image),
+            grid=grid,
             fine_lifted=fine_lifted,
             fine_valid=fine_valid,
             points=points if self.fine_attention is not None else None,
@@ -450,9 +450,7 @@ class ReferenceModel(nn.Module):
             self.config.temperature,
             centre=self.config.centre_features,
             prior=prior,
-            features=self._set_pair_features(e, pixel_sets, point_sets)
-            if self.fine_attention is not None
-            else None,
+            features=self._set_pair_features(e, pixel_sets, point_sets),
         )
         return corr, pixel_sets, point_sets
 
@@ -477,11 +475,7 @@ class ReferenceModel(nn.Module):
         patch_idx, node_idx = top.indices // nc, top.indices % nc
         guide = (points, K, R0.detach(), t0.detach())
         corr, _, _ = self._correspondences(e, patch_idx, node_idx, top.values, guide)
-        if cfg.use_dct if use_dct is None else use_dct:
-            x, offsets = self._offsets(e, corr, points, K)
-            x = x + offsets
-        else:
-            x = gather(points, corr.point_idx)
+        x = self._matched_points(e, corr, points, K, use_dct)
         sol = pnp_ransac(
             x,
             corr.pixels.expand(b, -1, -1),
@@ -505,6 +499,21 @@ class ReferenceModel(nn.Module):
             node_idx,
             e.groups,
         )
+
+    def _matched_points(
+        self,
+        e: Encoding,
+        corr: Correspondences,
+        points: torch.Tensor,
+        K: torch.Tensor,
+        use_dct: bool | None,
+    ) -> torch.Tensor:
+        """The matched points, moved by the DCT offsets where they are used (``use_dct``,
+        default the config's); the head's work (for "neighbours" a kNN search) only then."""
+        if self.config.use_dct if use_dct is None else use_dct:
+            x, offsets = self._offsets(e, corr, points, K)
+            return x + offsets
+        return gather(points, corr.point_idx)
 
     def _offsets(
         self,
@@ -871,11 +880,7 @@ class ReferenceModel(nn.Module):
                 cfg.centre_features,
             )
             corr = corr._replace(pixels=subpixel_pixels(corr, expected, point_sets, cfg.per_patch))
-        if cfg.use_dct if use_dct is None else use_dct:
-            x, offsets = self._offsets(e, corr, points, K)
-            x = x + offsets
-        else:  # the head's work (for "neighbours" a kNN search) only where it is used
-            x = gather(points, corr.point_idx)
+        x = self._matched_points(e, corr, points, K, use_dct)
         pixels = corr.pixels.expand(b, -1, -1)
         # with a verified rigid motion, BPnP refines from it on the matches it reprojects
         # within verify_threshold (and, with fine_verify, that agree with it in 3-D);
