@@ -229,3 +229,38 @@ def test_register_passes_the_seed_mode_and_the_match_weights_to_the_fine_pnp(
         assert key in INFERENCE_KEYS
     with pytest.raises(ValueError, match="coarse_seed"):
         ModelConfig(coarse_seed="best")
+
+
+def test_coarse_temperature_ranks_the_patch_pairs_at_inference_only() -> None:
+    torch.manual_seed(0)
+    b = _pair()
+    cfg = {**TINY, "coarse_verify": 0.0, "coarse_pnp": 0.0}
+    model = ReferenceModel(ModelConfig(**cfg)).eval()
+    gen = lambda: torch.Generator().manual_seed(0)
+    plain = model.register(b.image, b.points, b.K, b.depth, generator=gen())
+    model.config = ModelConfig(**cfg, coarse_temperature=model.config.temperature)
+    same = model.register(b.image, b.points, b.K, b.depth, generator=gen())
+    assert torch.equal(plain.patch_idx, same.patch_idx) and torch.equal(plain.R, same.R)
+    # a sharper dual softmax: the patch pairs are the top pairs of that softmax's scores
+    model.config = ModelConfig(**cfg, coarse_temperature=0.02)
+    sharp = model.register(b.image, b.points, b.K, b.depth, generator=gen())
+    with torch.no_grad():
+        e = model.encode(b.image, b.points, b.K, b.depth, torch.Generator().manual_seed(0))
+        sim = e.coarse_2d @ e.coarse_3d.transpose(1, 2)
+        assert e.patch_valid is not None
+        sim = sim.masked_fill(~e.patch_valid[..., None], -10.0)
+        top = dro.models.dual_softmax(sim, 0.02).flatten(1).topk(TINY["test_patches"]).indices
+    nc = sim.shape[-1]
+    assert torch.equal(sharp.patch_idx, top // nc) and torch.equal(sharp.node_idx, top % nc)
+    assert not torch.equal(
+        sharp.patch_idx * nc + sharp.node_idx, plain.patch_idx * nc + plain.node_idx
+    )
+    # training ignores it: the same weights give the same losses
+    losses = []
+    for t in (0.0, 0.02):
+        model.config = ModelConfig(**cfg, coarse_temperature=t)
+        out = model(b.image, b.points, b.K, b.depth, b.R, b.t, torch.Generator().manual_seed(0))
+        losses.append(out.loss)
+    assert torch.equal(losses[0], losses[1])
+    with pytest.raises(ValueError, match="coarse_temperature"):
+        ModelConfig(coarse_temperature=-0.1)

@@ -232,6 +232,17 @@ def loss_of(att: CoarseAttention, d: dict[str, torch.Tensor], cfg: Any) -> torch
 
 
 @torch.no_grad()
+def val_loss(att: CoarseAttention, d: dict[str, torch.Tensor], cfg: Any, chunk: int = 8) -> float:
+    """The coarse loss over all held-out pairs (in chunks: attention over 1200 tokens)."""
+    n = d["c2"].shape[0]
+    total = 0.0
+    for s in range(0, n, chunk):
+        part = {k: v[s : s + chunk] for k, v in d.items()}
+        total += float(loss_of(att, part, cfg)) * part["c2"].shape[0]
+    return total / n
+
+
+@torch.no_grad()
 def pir(att: CoarseAttention, d: dict[str, torch.Tensor], cfg: Any, chunk: int = 8) -> float:
     """PIR of the ``test_patches`` best pairs by dual softmax (invalid patches never)."""
     hits = []
@@ -288,9 +299,8 @@ def main() -> None:
     n = fit["c2"].shape[0]
     print(f"{n} pairs to fit on, {val['c2'].shape[0]} held out", flush=True)
     att = fitted_attention(model, args.layers, args.angles)
-    with torch.no_grad():
-        shipped = pir(model.coarse_attention, val, cfg)
-        base_loss = float(loss_of(model.coarse_attention, val, cfg))
+    own = fast(copy.deepcopy(model.coarse_attention))
+    shipped, base_loss = pir(own, val, cfg), val_loss(own, val, cfg)
     print(f"checkpoint: val loss {base_loss:.4f}, PIR {100 * shipped:.1f}", flush=True)
     opt = torch.optim.AdamW(att.parameters(), lr=args.lr, weight_decay=1e-4)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, args.steps)
@@ -306,9 +316,7 @@ def main() -> None:
         sched.step()
         running += float(loss)
         if step % args.eval_every == 0 or step == args.steps:
-            with torch.no_grad():
-                vloss = float(loss_of(att, val, cfg))
-            p = pir(att, val, cfg)
+            vloss, p = val_loss(att, val, cfg), pir(att, val, cfg)
             print(
                 f"step {step}: fit loss {running / args.eval_every:.4f}, val loss {vloss:.4f},"
                 f" PIR {100 * p:.1f} (checkpoint {100 * shipped:.1f}), {time.time() - t0:.0f} s",

@@ -68,6 +68,7 @@ INFERENCE_KEYS = (
     "ransac_threshold",
     "ransac_hypotheses",
     "test_patches",
+    "coarse_temperature",
 )
 
 ImageInput = Literal["rgb", "rgbd"]
@@ -103,6 +104,9 @@ class ModelConfig:
             (:class:`~diffreg_ops.models.CoarseAttention`; 0: none).
         coarse_heads: attention heads.
         temperature: dual-softmax temperature (both levels).
+        coarse_temperature: inference: the coarse dual softmax's temperature when it
+            ranks the patch pairs (the coarse matching, the coarse PnP's candidates and
+            the guided pass; 0: ``temperature``). Training always uses ``temperature``.
         train_patches: ground-truth patch pairs per sample during training.
         test_patches: predicted patch pairs per sample at inference.
         per_patch: correspondences per patch pair.
@@ -247,6 +251,7 @@ class ModelConfig:
     coarse_layers: int = 2
     coarse_heads: int = 4
     temperature: float = 0.1
+    coarse_temperature: float = 0.0
     train_patches: int = 32
     test_patches: int = 64
     per_patch: int = 4
@@ -314,6 +319,9 @@ class ModelConfig:
             raise ValueError(f"coarse_verify: expected >= 0, got {self.coarse_verify!r}")
         if self.coarse_verify > 0 and self.image_input != "rgbd":
             raise ValueError("coarse_verify: needs image_input = 'rgbd' (lifted patch centres)")
+        if not self.coarse_temperature >= 0:
+            got = self.coarse_temperature
+            raise ValueError(f"coarse_temperature: expected >= 0 (0: temperature), got {got!r}")
         if not self.coarse_pnp >= 0:
             raise ValueError(f"coarse_pnp: expected >= 0 pixels, got {self.coarse_pnp!r}")
         if not self.coarse_rank >= 0:

@@ -470,7 +470,8 @@ class ReferenceModel(nn.Module):
         cfg = self.config
         b, nc = sim.shape[0], sim.shape[2]
         prior = pose_prior_logits(e.patch_rays, e.nodes, R0.detach(), t0.detach(), cfg.guided_sigma)
-        scores = dual_softmax(sim + cfg.temperature * prior, cfg.temperature).flatten(1)
+        temp = cfg.coarse_temperature or cfg.temperature
+        scores = dual_softmax(sim + temp * prior, temp).flatten(1)
         top = scores.topk(min(cfg.test_patches, scores.shape[1]), dim=1)
         patch_idx, node_idx = top.indices // nc, top.indices % nc
         guide = (points, K, R0.detach(), t0.detach())
@@ -809,13 +810,14 @@ class ReferenceModel(nn.Module):
         if e.patch_valid is not None:  # image patches without depth are never matched
             sim = sim.masked_fill(~e.patch_valid[..., None], -10.0)
         plain_sim = sim
+        temp = cfg.coarse_temperature or cfg.temperature  # inference may rank sharper
         if sigma > 0:
             if pose_prior is None:
                 eye = torch.eye(3, dtype=sim.dtype, device=sim.device)
                 pose_prior = (eye.expand(b, 3, 3), sim.new_zeros(b, 3))
             prior = pose_prior_logits(e.patch_rays, e.nodes, *pose_prior, sigma)
-            sim = sim + cfg.temperature * prior  # logits sim / T + log-prior
-        scores = dual_softmax(sim, cfg.temperature).flatten(1)
+            sim = sim + temp * prior  # logits sim / T + log-prior
+        scores = dual_softmax(sim, temp).flatten(1)
         nc = e.coarse_3d.shape[1]
         num = min(cfg.test_patches, scores.shape[1])
         verified = None
