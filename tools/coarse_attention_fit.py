@@ -18,6 +18,10 @@ the input one with the fitted attention (and ``coarse_layers``)::
     python tools/coarse_attention_fit.py reference.toml reference.pt \\
         --train data/synthetic/coarse_train_a --val data/synthetic/val200_240 \\
         --layers 4 --steps 3000 --out /tmp/w/coarse4.pt
+
+``--sweep`` prints the checkpoint's own held-out PIR by the dual softmax's temperature and
+the number of pairs kept instead (what ``coarse_temperature`` was chosen from). PIR here
+ranks with ``temperature`` unless the config sets ``coarse_temperature``.
 """
 
 from __future__ import annotations
@@ -243,14 +247,23 @@ def val_loss(att: CoarseAttention, d: dict[str, torch.Tensor], cfg: Any, chunk: 
 
 
 @torch.no_grad()
-def pir(att: CoarseAttention, d: dict[str, torch.Tensor], cfg: Any, chunk: int = 8) -> float:
-    """PIR of the ``test_patches`` best pairs by dual softmax (invalid patches never)."""
+def pir(
+    att: CoarseAttention,
+    d: dict[str, torch.Tensor],
+    cfg: Any,
+    temperature: float | None = None,
+    num: int | None = None,
+    chunk: int = 8,
+) -> float:
+    """PIR of the ``num`` (``test_patches``) best pairs by dual softmax at ``temperature``
+    (the config's inference one; invalid patches never)."""
+    temp = temperature or cfg.coarse_temperature or cfg.temperature
     hits = []
     for s in range(0, d["c2"].shape[0], chunk):
         part = {k: v[s : s + chunk] for k, v in d.items()}
         f2, f3 = features(att, part)
         sim = (f2 @ f3.transpose(1, 2)).masked_fill(~part["valid"][..., None], -10.0)
-        top = dual_softmax(sim, cfg.temperature).flatten(1).topk(cfg.test_patches, 1).indices
+        top = dual_softmax(sim, temp).flatten(1).topk(num or cfg.test_patches, 1).indices
         ov = torch.minimum(part["ov2"], part["ov3"]).float().flatten(1)
         hits.append(torch.gather(ov, 1, top) > 0.3)
     return float(torch.cat(hits).float().mean())
@@ -269,6 +282,7 @@ def main() -> None:
     ap.add_argument("--lr", type=float, default=2e-4)
     ap.add_argument("--eval-every", type=int, default=250)
     ap.add_argument("--cache-dir", default=None, help="keep the caches here")
+    ap.add_argument("--sweep", action="store_true", help="PIR by temperature; no fit")
     ap.add_argument("--cache-only", action="store_true", help="cache --train and stop")
     ap.add_argument("--out", default=None, help="write the fitted checkpoint here")
     args = ap.parse_args()
@@ -294,6 +308,12 @@ def main() -> None:
             cached(root)
         return
     val = cached(args.val)
+    if args.sweep:  # the checkpoint's attention: PIR by temperature and pair count
+        own = fast(copy.deepcopy(model.coarse_attention))
+        for temp in (0.02, 0.05, 0.1, 0.2):
+            row = [f"{100 * pir(own, val, cfg, temp, k):.1f}" for k in (128, 64, 32)]
+            print(f"temperature {temp}: PIR of the best 128 / 64 / 32 pairs {' / '.join(row)}")
+        return
     parts = [cached(r) for r in args.train]
     fit = {f: torch.cat([p[f] for p in parts]) for f in FIELDS}
     n = fit["c2"].shape[0]
