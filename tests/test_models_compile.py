@@ -23,6 +23,7 @@ import pytest
 import torch
 
 from diffreg_ops.data import SyntheticPairs
+from diffreg_ops.metrics import relative_rotation_error
 from diffreg_ops.models import ReferenceModel, encoders, farthest_point_sampling, load_config
 from diffreg_ops.models._geometry import gather
 from diffreg_ops.models.train import PreparedPairs, load_pretrained
@@ -105,8 +106,18 @@ def _check_register(backend: str, dtype: torch.dtype, rtol: float, verified: boo
     compiled = torch.compile(model.register, backend=backend)
     got = compiled(*args[:4], generator=gen())
     assert torch.equal(want.pixels, got.pixels)
-    torch.testing.assert_close(got.R, want.R, rtol=rtol, atol=rtol)
-    torch.testing.assert_close(got.t, want.t, rtol=rtol, atol=rtol)
+    torch.testing.assert_close(got.points_3d, want.points_3d, rtol=rtol, atol=rtol)
+    # where RANSAC keeps the same inliers, the poses agree to round-off; a match at the edge
+    # of one of its inlier tests can flip under the compiled code's other round-off (seen
+    # on one of ~90 inliers with the shipped weights), which moves that pose by a fraction
+    # of a degree: at most one flip per pair, and a pose close to eager's
+    flips = (want.inliers != got.inliers).sum(1)
+    same = flips == 0
+    assert int(flips.max()) <= 1
+    torch.testing.assert_close(got.R[same], want.R[same], rtol=rtol, atol=rtol)
+    torch.testing.assert_close(got.t[same], want.t[same], rtol=rtol, atol=rtol)
+    assert float(relative_rotation_error(got.R, want.R).max()) < 0.5  # degrees
+    assert float((got.t - want.t).norm(dim=-1).max()) < 0.02  # metres
 
 
 def _model_syncs(B: int) -> dict[str, Any]:
