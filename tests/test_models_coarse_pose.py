@@ -262,5 +262,7 @@ def test_coarse_temperature_ranks_the_patch_pairs_at_inference_only() -> None:
         out = model(b.image, b.points, b.K, b.depth, b.R, b.t, torch.Generator().manual_seed(0))
         losses.append(out.loss)
     assert torch.equal(losses[0], losses[1])
+    assert ModelConfig(**cfg).ranking_temperature == ModelConfig(**cfg).temperature
+    assert ModelConfig(**cfg, coarse_temperature=0.02).ranking_temperature == 0.02
     with pytest.raises(ValueError, match="coarse_temperature"):
         ModelConfig(coarse_temperature=-0.1)

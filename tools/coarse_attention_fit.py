@@ -29,7 +29,6 @@ from __future__ import annotations
 import argparse
 import copy
 import dataclasses
-import math
 import time
 import types
 from pathlib import Path
@@ -101,6 +100,17 @@ def stack(rows: list[dict[str, torch.Tensor]]) -> dict[str, torch.Tensor]:
     return {f: torch.stack([r[f] for r in rows]) for f in FIELDS}
 
 
+def _read_table(emb: DistanceEmbedding, x: torch.Tensor, step: float) -> torch.Tensor:
+    """``emb.mlp(emb._sinusoid(x))`` for every entry of ``x`` (embedding units, >= 0), the MLP
+    run on a grid of ``step`` only and interpolated linearly: ``(*x.shape, heads)``."""
+    grid = torch.arange(int(float(x.max()) / step) + 2, dtype=x.dtype) * step
+    table = emb.mlp(emb._sinusoid(grid, emb.dim))  # (G, heads)
+    u = x / step
+    i = u.floor().long()
+    w = (u - i)[..., None]
+    return table[i] * (1 - w) + table[i + 1] * w
+
+
 def _table_bias(
     emb: DistanceEmbedding, positions: torch.Tensor, valid: torch.Tensor | None = None
 ) -> torch.Tensor:
@@ -112,13 +122,7 @@ def _table_bias(
     running on all ``L^2`` pairs.
     """
     d = torch.cdist(positions, positions) / emb.sigma
-    h = 1.0 / 64
-    grid = torch.arange(int(float(d.max()) / h) + 2, dtype=d.dtype) * h
-    table = emb.mlp(emb._sinusoid(grid, emb.dim))  # (G, heads)
-    x = d / h
-    i = x.floor().long()
-    w = (x - i)[..., None]
-    bias = (table[i] * (1 - w) + table[i + 1] * w).permute(0, 3, 1, 2)
+    bias = _read_table(emb, d, 1.0 / 64).permute(0, 3, 1, 2)
     if valid is not None:
         bias = bias.masked_fill(~valid[:, None, None, :], -1e4)
     return bias
@@ -132,22 +136,20 @@ def fast(att: CoarseAttention) -> CoarseAttention:
     return att
 
 
-class AngleBias(torch.nn.Module):
+class AngleBias(DistanceEmbedding):
     """Per-head biases of the angles at each token between its pair and its neighbours.
 
-    ``bias[b, h, i, j] = max_x MLP(sin_emb(theta_ijx))_h`` over the ``k`` nearest
+    ``bias[b, h, i, j] = max_x MLP(sin_emb(theta_ijx / sigma))_h`` over the ``k`` nearest
     neighbours ``x`` of token ``i``, ``theta_ijx`` the angle between ``p_j - p_i`` and
     ``p_x - p_i`` (GeoTransformer's angular embedding, as a scalar bias per head; invariant
-    to rigid motions). The MLP is read off a table of angles (1-D), and its last layer
-    starts at zero: added to a model's biases it changes nothing until it is fit.
+    to rigid motions): :class:`DistanceEmbedding`'s MLP on an angle in place of a distance,
+    read off a table of angles (1-D). Its last layer starts at zero: added to a model's
+    biases it changes nothing until it is fit.
     """
 
     def __init__(self, heads: int, k: int = 3, dim: int = 32, scale: float = 15.0) -> None:
-        super().__init__()
-        self.k, self.dim, self.scale = k, dim, scale
-        self.mlp = torch.nn.Sequential(
-            torch.nn.Linear(dim, dim), torch.nn.ReLU(), torch.nn.Linear(dim, heads)
-        )
+        super().__init__(heads, sigma=1.0 / scale, dim=dim)
+        self.k, self.scale = k, scale
         torch.nn.init.zeros_(self.mlp[2].weight)
         torch.nn.init.zeros_(self.mlp[2].bias)
 
@@ -161,17 +163,8 @@ class AngleBias(torch.nn.Module):
         rel = positions[:, None, :, :] - positions[:, :, None, :]  # (B, i, j, 3)
         nbr = torch.gather(rel, 2, nb[..., None].expand(-1, -1, -1, 3))  # (B, i, k, 3)
         cos = F.normalize(rel, dim=-1) @ F.normalize(nbr, dim=-1).transpose(-1, -2)
-        theta = torch.acos(cos.clamp(-1.0, 1.0)) * self.scale  # (B, i, j, k)
-        h = 1.0 / 16
-        grid = torch.arange(int(torch.pi * self.scale / h) + 2, dtype=d.dtype) * h
-        half = self.dim // 2
-        freq = torch.exp(torch.arange(half, dtype=d.dtype) * (-math.log(1e4) / half))
-        ang = grid[:, None] * freq
-        table = self.mlp(torch.cat((ang.sin(), ang.cos()), dim=-1))  # (G, heads)
-        x = theta / h
-        i = x.floor().long()
-        w = (x - i)[..., None]
-        bias = (table[i] * (1 - w) + table[i + 1] * w).amax(dim=3)  # (B, i, j, heads)
+        theta = torch.acos(cos.clamp(-1.0, 1.0)) * self.scale  # (B, i, j, k), 1 / sigma
+        bias = _read_table(self, theta, 1.0 / 16).amax(dim=3)  # (B, i, j, heads)
         return bias.permute(0, 3, 1, 2)
 
 
@@ -257,7 +250,7 @@ def pir(
 ) -> float:
     """PIR of the ``num`` (``test_patches``) best pairs by dual softmax at ``temperature``
     (the config's inference one; invalid patches never)."""
-    temp = temperature or cfg.coarse_temperature or cfg.temperature
+    temp = temperature or cfg.ranking_temperature
     hits = []
     for s in range(0, d["c2"].shape[0], chunk):
         part = {k: v[s : s + chunk] for k, v in d.items()}

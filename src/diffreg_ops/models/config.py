@@ -360,6 +360,12 @@ class ModelConfig:
             raise ValueError("fine_verify: needs coarse_verify > 0 (it refits the verified motion)")
         self.csd_t_range = (float(self.csd_t_range[0]), float(self.csd_t_range[1]))
 
+    @property
+    def ranking_temperature(self) -> float:
+        """The temperature that ranks the patch pairs at inference: ``coarse_temperature``,
+        or ``temperature`` where it is 0."""
+        return self.coarse_temperature or self.temperature
+
     def with_inference_settings(self, source: ModelConfig) -> ModelConfig:
         """This architecture, run as ``source`` runs: ``source``'s ``INFERENCE_KEYS``
         replace this config's (what ``diffreg-ops eval`` does with a checkpoint's config

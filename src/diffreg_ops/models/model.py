@@ -470,7 +470,7 @@ class ReferenceModel(nn.Module):
         cfg = self.config
         b, nc = sim.shape[0], sim.shape[2]
         prior = pose_prior_logits(e.patch_rays, e.nodes, R0.detach(), t0.detach(), cfg.guided_sigma)
-        temp = cfg.coarse_temperature or cfg.temperature
+        temp = cfg.ranking_temperature
         scores = dual_softmax(sim + temp * prior, temp).flatten(1)
         top = scores.topk(min(cfg.test_patches, scores.shape[1]), dim=1)
         patch_idx, node_idx = top.indices // nc, top.indices % nc
@@ -810,7 +810,7 @@ class ReferenceModel(nn.Module):
         if e.patch_valid is not None:  # image patches without depth are never matched
             sim = sim.masked_fill(~e.patch_valid[..., None], -10.0)
         plain_sim = sim
-        temp = cfg.coarse_temperature or cfg.temperature  # inference may rank sharper
+        temp = cfg.ranking_temperature  # inference may rank sharper than training
         if sigma > 0:
             if pose_prior is None:
                 eye = torch.eye(3, dtype=sim.dtype, device=sim.device)
